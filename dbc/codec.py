@@ -1,0 +1,218 @@
+"""Pack and unpack by message name with cantools; E2E on transmit, every check on receive.
+
+The packer sets the alive counter and the CRC (computed last, as opendbc's CANPacker).
+The receiver checks DLC, CRC, counter progression and signal ranges, never takes
+values from a bad frame, counts each kind of rejection, and tracks freshness against
+the cycle time in the DBC (anchor-openpilot.md §3.3, §7 items 6-7).
+"""
+
+import math
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import can
+import cantools
+
+from dbc import DBC_PATH, e2e
+from dbc.limits import RX_COUNTER_FAIL_LIMIT, RX_TIMEOUT_CYCLE_MULTIPLE
+
+COUNTER_SIGNAL = "alive_counter"
+CRC_SIGNAL = "crc8"
+# A forward counter jump of up to this many is accepted (up to 2 lost frames);
+# 0 is a repeated (stale) frame, more is a wrong sequence.
+COUNTER_MAX_DELTA = 3
+# Rejection kinds, in the order the checks run.
+REJECT_KINDS = ("unknown_id", "dlc", "crc", "counter_repeated", "counter_jump", "range")
+
+
+class ContractError(Exception):
+    """The DBC is missing, malformed or breaks the project's E2E layout rules."""
+
+
+@dataclass(frozen=True)
+class MessageSpec:
+    name: str
+    frame_id: int
+    length: int
+    cycle_time_s: float | None
+    data_id: int | None            # None: not E2E protected
+    senders: tuple
+    db_message: object = field(repr=False, compare=False)
+
+
+class Contract:
+    """The DBC, loaded strictly, with per-message E2E data id and cycle time."""
+
+    def __init__(self, path: Path | str = DBC_PATH):
+        path = Path(path)
+        if not path.is_file():
+            raise ContractError(f"DBC file not found: {path}; pass --dbc with the path of hil_nmpc.dbc")
+        try:
+            self.db = cantools.database.load_file(str(path), strict=True)
+        except Exception as exc:  # cantools raises several parser/format error types
+            raise ContractError(f"cannot load DBC {path} strictly: {str(exc).splitlines()[0]}; fix the file or pass another --dbc") from None
+        self.path = path
+        self.specs = {}
+        for message in self.db.messages:
+            attrs = message.dbc.attributes if message.dbc else {}
+            data_id = attrs["E2EDataID"].value if "E2EDataID" in attrs else 0
+            names = {s.name for s in message.signals}
+            protected = COUNTER_SIGNAL in names and CRC_SIGNAL in names
+            if protected:
+                counter, crc = message.get_signal_by_name(COUNTER_SIGNAL), message.get_signal_by_name(CRC_SIGNAL)
+                if (counter.start, counter.length, crc.start, crc.length, message.length) != (52, 4, 56, 8, 8):
+                    raise ContractError(f"{message.name}: E2E signals must be alive_counter 52|4 and crc8 56|8 in an 8-byte frame")
+                if not data_id:
+                    raise ContractError(f"{message.name}: E2E protected message needs a non-zero E2EDataID attribute")
+            cycle = message.cycle_time / 1000.0 if message.cycle_time else None
+            self.specs[message.name] = MessageSpec(message.name, message.frame_id, message.length, cycle,
+                                                   data_id if protected else None, tuple(message.senders), message)
+        self.by_id = {spec.frame_id: spec for spec in self.specs.values()}
+
+    def spec(self, name: str) -> MessageSpec:
+        try:
+            return self.specs[name]
+        except KeyError:
+            raise KeyError(f"no message {name!r} in {self.path.name}") from None
+
+    def decode_raw(self, frame_id: int, data: bytes) -> dict:
+        """Decode without any check (for tools that look at bad frames too)."""
+        return self.db.decode_message(frame_id, data, decode_choices=False)
+
+
+@lru_cache(maxsize=4)
+def load_contract(path: str | None = None) -> Contract:
+    return Contract(path or DBC_PATH)
+
+
+class Packer:
+    """Builds protected frames by message name; one alive counter per message."""
+
+    def __init__(self, contract: Contract | None = None):
+        self.contract = contract or load_contract()
+        self._counters = {}
+
+    def pack(self, name: str, values: dict, counter: int | None = None, saturate: bool = False) -> can.Message:
+        """Frame for `name`. `counter` forces the alive counter (messages of one sample share it);
+        otherwise it advances by one per call. `saturate` clips values into the signal ranges
+        (a sensor saturates); without it an out-of-range value raises ValueError."""
+        spec = self.contract.spec(name)
+        message = spec.db_message
+        data = dict(values)
+        for signal in message.signals:
+            if signal.name in (COUNTER_SIGNAL, CRC_SIGNAL):
+                continue
+            if signal.name not in data:
+                raise ValueError(f"{name}: missing value for signal {signal.name}")
+            value = float(data[signal.name])
+            if not math.isfinite(value):
+                raise ValueError(f"{name}: non-finite value {value} for signal {signal.name}")
+            if saturate:
+                value = min(max(value, signal.minimum), signal.maximum)
+            elif not signal.minimum - 1e-9 <= value <= signal.maximum + 1e-9:
+                raise ValueError(f"{name}: {signal.name}={value} outside [{signal.minimum}, {signal.maximum}] {signal.unit or ''}")
+            data[signal.name] = min(max(value, signal.minimum), signal.maximum)
+        if spec.data_id is not None:
+            if counter is None:
+                counter = (self._counters.get(name, -1) + 1) % e2e.COUNTER_MODULO
+            self._counters[name] = counter
+            data[COUNTER_SIGNAL] = counter
+            data[CRC_SIGNAL] = 0
+        raw = bytearray(message.encode(data, scaling=True, strict=True))
+        if spec.data_id is not None:
+            e2e.protect(spec.data_id, raw)
+        return can.Message(arbitration_id=spec.frame_id, data=raw, is_extended_id=False)
+
+
+@dataclass
+class _RxState:
+    values: dict | None = None
+    counter: int | None = None
+    rx_time_s: float | None = None
+    counter_fail: int = 0
+    frames_ok: int = 0
+
+
+class Receiver:
+    """Validates every received frame; keeps the latest good values per message."""
+
+    def __init__(self, contract: Contract | None = None, accept: tuple | None = None, clock=time.monotonic):
+        self.contract = contract or load_contract()
+        self.accept = set(accept) if accept else set(self.contract.specs)
+        self.clock = clock
+        self.rejected = Counter({kind: 0 for kind in REJECT_KINDS})
+        self.lost_frames = 0
+        self._state = {name: _RxState() for name in self.accept}
+
+    @property
+    def rejected_total(self) -> int:
+        return sum(self.rejected.values())
+
+    def feed(self, frame: can.Message, now: float | None = None):
+        """Check one frame. Returns (name, values, counter) when accepted, else None."""
+        spec = self.contract.by_id.get(frame.arbitration_id)
+        if spec is None or spec.name not in self.accept or frame.is_extended_id or frame.is_remote_frame or frame.is_error_frame:
+            self.rejected["unknown_id"] += 1
+            return None
+        data = bytes(frame.data)
+        if len(data) != spec.length or frame.dlc != spec.length:
+            self.rejected["dlc"] += 1
+            return None
+        state = self._state[spec.name]
+        counter = None
+        if spec.data_id is not None:
+            if not e2e.check(spec.data_id, data):
+                self.rejected["crc"] += 1
+                return None
+            counter = data[6] >> 4
+            if state.counter is not None:
+                delta = e2e.counter_delta(state.counter, counter)
+                if delta == 0:
+                    self.rejected["counter_repeated"] += 1
+                    state.counter_fail = min(state.counter_fail + 1, RX_COUNTER_FAIL_LIMIT)
+                    return None
+                if delta > COUNTER_MAX_DELTA:
+                    self.rejected["counter_jump"] += 1
+                    state.counter_fail = min(state.counter_fail + 1, RX_COUNTER_FAIL_LIMIT)
+                    state.counter = counter     # resynchronise: the next frame must follow this one
+                    return None
+                self.lost_frames += delta - 1
+        values = self.contract.db.decode_message(spec.frame_id, data, decode_choices=False)
+        for signal in spec.db_message.signals:
+            value = values[signal.name]
+            if not signal.minimum - 1e-9 <= value <= signal.maximum + 1e-9:
+                self.rejected["range"] += 1
+                return None
+        state.counter = counter
+        state.counter_fail = max(state.counter_fail - 1, 0)
+        state.values = values
+        state.rx_time_s = self.clock() if now is None else now
+        state.frames_ok += 1
+        return spec.name, values, counter
+
+    def latest(self, name: str):
+        state = self._state[name]
+        return state.values
+
+    def age_s(self, name: str, now: float | None = None) -> float:
+        state = self._state[name]
+        if state.rx_time_s is None:
+            return math.inf
+        return (self.clock() if now is None else now) - state.rx_time_s
+
+    def is_valid(self, name: str, now: float | None = None, timeout_multiple: float = RX_TIMEOUT_CYCLE_MULTIPLE) -> bool:
+        """Fresh within `timeout_multiple` cycle times (DBC GenMsgCycleTime) and counter healthy."""
+        spec = self.contract.spec(name)
+        state = self._state[name]
+        if state.values is None or state.counter_fail >= RX_COUNTER_FAIL_LIMIT:
+            return False
+        if spec.cycle_time_s is None:
+            return True
+        return self.age_s(name, now) <= timeout_multiple * spec.cycle_time_s
+
+    def stats(self) -> dict:
+        return {"rejected": dict(self.rejected), "rejected_total": self.rejected_total, "lost_frames": self.lost_frames,
+                "accepted": {name: state.frames_ok for name, state in self._state.items()}}

@@ -1,0 +1,99 @@
+"""`hil`: the user tools around ECU and plant."""
+
+import argparse
+import sys
+
+DESCRIPTION = """User tools of the HIL NMPC prototype.
+
+  demo        build what is missing, bring up the bus, run plant + ECU + recorder, report
+  record      write every frame of a bus to a candump -L log (or .asc/.blf by extension)
+  analyze     timing and control KPIs (and plots) from a trace and the DBC
+  campaign    run the paper's scenario sets for several controllers; report beside the paper
+  vcan        bring vcan0 up (`hil vcan up`) or say why it cannot (`hil vcan status`)
+  bus-check   two processes exchange protected frames; round trip, losses, rejections
+  dbc-report  messages, senders, cycle times, bus load, unprotected messages
+
+Bus specs (--bus): socketcan:vcan0 | loopback[:PORT] | auto | interface=NAME,channel=CH[,bitrate=N]
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="hil", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("demo", help="run plant, ECU and recorder on a bus in real time and report")
+    p.add_argument("--bus", default="auto", help="bus spec (default auto: vcan0 if usable, else loopback)")
+    p.add_argument("--scenario", default="nominal", help="scenario name (`plant scenarios`) or file")
+    p.add_argument("--controller", default="planar", help="planar | nl-bicycle | lin-bicycle")
+    p.add_argument("-o", "--output", default="out/demo", help="directory for trace, truth, summaries, plots")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+
+    p = sub.add_parser("record", help="record a bus to a candump -L log")
+    p.add_argument("--bus", default="auto")
+    p.add_argument("-o", "--output", required=True, help="output file; .log = candump -L, .asc, .blf, .csv")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: until Ctrl-C)")
+
+    p = sub.add_parser("analyze", help="timing and control KPIs from a trace")
+    p.add_argument("trace", help="candump -L log or any python-can log (.log .asc .blf .csv, .gz)")
+    p.add_argument("--dbc", default=None, help="DBC file (default: the project's dbc/hil_nmpc.dbc)")
+    p.add_argument("--truth", default=None, help="plant ground-truth CSV for g-g and Kamm-circle KPIs")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--plots", default=None, metavar="DIR", help="write PNG plots to DIR")
+
+    p = sub.add_parser("campaign", help="run scenario sets x controllers; report.md + results.json")
+    p.add_argument("--set", default="all", help="1 | 2 | 3 | 4 | prebrake | all")
+    p.add_argument("--controllers", default="planar,nl-bicycle,lin-bicycle")
+    p.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"))
+    p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("-o", "--output", required=True, metavar="DIR")
+
+    p = sub.add_parser("vcan", help="bring up vcan0 or tell why not")
+    p.add_argument("action", choices=("up", "status"))
+    p.add_argument("--channel", default="vcan0")
+
+    p = sub.add_parser("bus-check", help="round trip of protected frames between two processes")
+    p.add_argument("--bus", default="auto")
+    p.add_argument("--duration", type=float, default=3.0)
+    p.add_argument("--json", action="store_true")
+
+    p = sub.add_parser("dbc-report", help="DBC messages, cycle times, bus load at 500 kbit/s")
+    p.add_argument("--dbc", default=None)
+    p.add_argument("--json", action="store_true")
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    if args.command == "demo":
+        from tools import demo
+        return demo.main(args)
+    if args.command == "record":
+        from tools import record
+        return record.main(args)
+    if args.command == "analyze":
+        from tools import analyze
+        return analyze.main(args)
+    if args.command == "campaign":
+        from tools import campaign
+        return campaign.main(args)
+    if args.command == "vcan":
+        from tools import vcan
+        ok, message = (vcan.vcan_up if args.action == "up" else vcan.vcan_status)(args.channel)
+        print(message, file=sys.stdout if ok else sys.stderr)
+        return 0 if ok else 1
+    if args.command == "bus-check":
+        from tools import bus_check
+        return bus_check.main(args)
+    if args.command == "dbc-report":
+        from tools import dbc_report
+        return dbc_report.main(args)
+    parser.error(f"unknown command {args.command}")
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
