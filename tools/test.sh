@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# All tests on a fresh machine: install (Python deps into .venv; as root also the Debian
+# packages of the vcan0 VM test), then pytest. Extra arguments go to pytest.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash tools/setup.sh
+if [ -f tools/install_system_deps.sh ]; then bash tools/install_system_deps.sh; fi
+export OPENBLAS_NUM_THREADS=1
+set +e
+.venv/bin/python -m pytest "$@"
+rc=$?
+set -e
+if [ "$rc" -eq 5 ]; then echo "test.sh: pytest collected no tests"; fi
+exit "$rc"
