@@ -1,0 +1,167 @@
+"""Generate, patch and compile the C solver of a controller; cache it by input hash.
+
+    ecu.codegen.build("planar", progress=True, force=False) -> Path of the .so
+
+The cache key is a hash of everything that shapes the binary: the model/OCP source
+files, the config files' bytes, the CasADi version, the compiler and its flags, and the
+patch version. Artifacts live in $HIL_CACHE_DIR (default ~/.cache/hil-nmpc), never in the
+repository; a build goes to a temporary directory and is renamed into place, under a
+file lock, so concurrent builders (parallel tests, two ECUs) are safe.
+
+`artifact_dir` and `cache_key` import no CasADi: the runtime uses them to find a build.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import importlib.metadata
+import importlib.util
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from functools import lru_cache
+from pathlib import Path
+
+from ecu import calibration, layout as L
+from ecu.codegen_patch import PATCH_VERSION, apply_all
+
+_ROOT = Path(__file__).resolve().parent
+# every source file whose content changes the generated C
+SOURCES = [_ROOT / f for f in ("models.py", "ocp.py", "layout.py", "calibration.py",
+                               "codegen_patch.py", "codegen.py")] + [_ROOT.parent / "dbc" / "limits.py"]
+CONFIGS = [calibration.VEHICLE_FILE, calibration.CONTROLLER_FILE]
+LIB_NAME = "solver"   # C symbol prefix of the generated function
+
+
+def cache_root() -> Path:
+    env = os.environ.get("HIL_CACHE_DIR")
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "hil-nmpc"
+
+
+def casadi_dir() -> Path:
+    spec = importlib.util.find_spec("casadi")
+    if spec is None or spec.origin is None:
+        raise RuntimeError("casadi is not installed; it is needed to build the solver")
+    return Path(spec.origin).parent
+
+
+@lru_cache(maxsize=None)
+def _compiler_version(cc: str) -> str:
+    try:
+        return subprocess.run([cc, "-dumpfullversion"], capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def cache_key(controller: str) -> str:
+    L.layout(controller)  # validates the name
+    tun = calibration.load_tuning()
+    h = hashlib.sha256()
+    h.update(f"controller={controller}\n".encode())
+    for f in SOURCES + CONFIGS:
+        h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
+    h.update(f"casadi={importlib.metadata.version('casadi')}\n".encode())
+    cc = tun.build["cc"]
+    h.update(f"cc={cc} {_compiler_version(cc)} flags={tun.build['cflags']}\n".encode())
+    h.update(f"patch={PATCH_VERSION}\n".encode())
+    return h.hexdigest()[:16]
+
+
+def artifact_dir(controller: str) -> Path:
+    return cache_root() / f"{controller}-{cache_key(controller)}"
+
+
+def library_path(controller: str) -> Path:
+    return artifact_dir(controller) / f"lib{LIB_NAME}.so"
+
+
+def _say(progress: bool, msg: str):
+    if progress:
+        print(msg, file=sys.stderr, flush=True)
+
+
+def generate_c(controller: str, out_dir: Path, nf: bool | None = None) -> Path:
+    """Generate and patch the C source of `controller` into out_dir; returns the .c path."""
+    import casadi as ca  # build time only
+
+    from ecu.ocp import sqp_rti_solver
+    tun = calibration.load_tuning()
+    solver, _ = sqp_rti_solver(controller, tun=tun, fname=LIB_NAME)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cg = ca.CodeGenerator(f"{LIB_NAME}.c", {"with_header": True})
+    cg.add(solver)
+    cg.generate(str(out_dir) + os.sep)
+    c_file = out_dir / f"{LIB_NAME}.c"
+    src = c_file.read_text()
+    c_file.write_text(apply_all(src, nf=bool(tun.solver["nf_patch"]) if nf is None else nf))
+    return c_file
+
+
+def compile_c(c_file: Path, so_file: Path) -> list:
+    tun = calibration.load_tuning()
+    cdir = casadi_dir()
+    cmd = [tun.build["cc"], *tun.build["cflags"], f"-I{cdir / 'include'}", str(c_file), "-o", str(so_file),
+           f"-L{cdir}", f"-Wl,-rpath,{cdir}", "-lhpipm", "-lblasfeo", "-lm"]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(f"compiling {c_file} failed ({' '.join(cmd)}):\n{r.stderr[-4000:]}")
+    return cmd
+
+
+def build(controller: str, progress: bool = True, force: bool = False) -> Path:
+    """Build (or find in the cache) the solver library of `controller`; returns the .so path."""
+    lay = L.layout(controller)
+    final = artifact_dir(controller)
+    so = final / f"lib{LIB_NAME}.so"
+    if so.exists() and not force:
+        return so
+    root = cache_root()
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / f".{controller}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if so.exists() and not force:
+            return so  # somebody else built it while we waited
+        t0 = time.monotonic()
+        tmp = Path(tempfile.mkdtemp(prefix=f".{controller}-", dir=root))
+        try:
+            _say(progress, f"[ecu build {controller}] 1/3 generating C with CasADi "
+                           f"(N={lay.N}, nx={lay.nx}, nu={lay.nu}) ...")
+            c_file = generate_c(controller, tmp)
+            _say(progress, f"[ecu build {controller}]     {c_file.stat().st_size / 1e6:.1f} MB of C, "
+                           f"{time.monotonic() - t0:.1f} s")
+            _say(progress, f"[ecu build {controller}] 2/3 compiling with {calibration.load_tuning().build['cc']} "
+                           "(tens of seconds) ...")
+            t1 = time.monotonic()
+            cmd = compile_c(c_file, tmp / so.name)
+            _say(progress, f"[ecu build {controller}]     compiled in {time.monotonic() - t1:.1f} s")
+            meta = dict(controller=controller, key=cache_key(controller), nx=lay.nx, nu=lay.nu, nw=lay.nw,
+                        ng=lay.ng, np=lay.np, N=lay.N, casadi=importlib.metadata.version("casadi"),
+                        patch=PATCH_VERSION, compile=cmd, built_unix=time.time())
+            (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
+            if final.exists():
+                shutil.rmtree(final)
+            os.replace(tmp, final)
+            _say(progress, f"[ecu build {controller}] 3/3 cached at {final} ({time.monotonic() - t0:.1f} s total)")
+        finally:
+            if tmp.exists():
+                shutil.rmtree(tmp, ignore_errors=True)
+    return so
+
+
+def main(argv=None):
+    import argparse
+    ap = argparse.ArgumentParser(description="build the NMPC solver libraries")
+    ap.add_argument("controllers", nargs="*", default=list(L.CONTROLLERS))
+    ap.add_argument("--force", action="store_true")
+    a = ap.parse_args(argv)
+    for c in a.controllers:
+        print(build(c, progress=True, force=a.force))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,96 @@
+"""Edits to the C that CasADi 3.8.2 generates for sqpmethod + HPIPM.
+
+Each patch finds an exact anchor line and raises PatchError when it is missing, so a
+CasADi upgrade that changes the generated code stops the build instead of silently
+shipping an unpatched solver (tests/ecu/test_codegen_patch.py checks this).
+
+1. REQUIRED (perf-probe step 7): the generated HPIPM call fills `struct
+   d_ocp_qp_ipm_arg` field by field and never initialises dual_gap_max, lam0_min,
+   t0_min, t0_init and update_fact_exit, which stay stack garbage; HPIPM then never meets
+   its exit test (every QP to iter_max, status 1). Fix: call
+   d_ocp_qp_ipm_arg_set_default(mode, &p.hpipm_options) before the first assignment;
+   the generated assignments that follow still override the defaults.
+2. Statistics: record the HPIPM status (worst over the SQP iterations of one call), the
+   summed IPM iterations and the SQP iteration count in file-scope variables, read by
+   the exported hil_solver_stats(); the generated solver otherwise drops the QP status.
+3. Iteration cap at run time: the SQP max_iter test compares against hil_max_iter
+   (set by hil_set_max_iter(), default the configured max_iter), so the runtime can
+   spend a second RTI iteration when time allows and the tests can iterate to
+   convergence with the same binary.
+4. Optional "nf" (perf-probe step 8): the same cap also as the first statement of the
+   SQP loop, which skips the re-linearisation after the last step (it only feeds the
+   convergence test). f and g outputs are then those of the last linearisation point.
+"""
+
+from __future__ import annotations
+
+import re
+
+PATCH_VERSION = "hil-1"
+
+_MU0 = re.compile(r"^(?P<ind>[ \t]*)p\.hpipm_options\.mu0 = [^;]*;[ \t]*$", re.M)
+_MODE = re.compile(r"^[ \t]*p\.hpipm_options\.mode = (?P<mode>\d+);[ \t]*$", re.M)
+_HPIPM_SOLVE = "  casadi_hpipm_solve(&d, arg, res, iw, w);\n"
+_LOOP = "  /* MAIN OPTIMIZATION LOOP */\n  while (1) {\n"
+_COUNTER = "    /* Increase counter */\n    iter_count++;\n"
+_MAXITER = re.compile(r"^    if \(iter_count >= (?P<n>\d+)\) break;\n", re.M)
+ARG_DEFAULT_CALL = "d_ocp_qp_ipm_arg_set_default((enum hpipm_mode) {mode}, &p.hpipm_options);"
+
+
+class PatchError(RuntimeError):
+    """The generated C no longer has the shape a patch expects (CasADi changed?)."""
+
+
+def _one(pattern_or_str, src: str, what: str):
+    if isinstance(pattern_or_str, str):
+        n = src.count(pattern_or_str)
+        if n != 1:
+            raise PatchError(f"{what}: expected exactly one anchor {pattern_or_str!r}, found {n}")
+        return src.index(pattern_or_str)
+    found = list(pattern_or_str.finditer(src))
+    if len(found) != 1:
+        raise PatchError(f"{what}: expected exactly one match of /{pattern_or_str.pattern}/, found {len(found)}")
+    return found[0]
+
+
+def patch_hpipm_arg_defaults(src: str) -> str:
+    """Insert the HPIPM argument default call before `p.hpipm_options.mu0 = ...;` (required)."""
+    mu0 = _MU0.search(src)
+    if mu0 is None:
+        raise PatchError("HPIPM fix: anchor line 'p.hpipm_options.mu0 = ...;' not found in the generated C")
+    mode = _MODE.search(src, mu0.end())
+    if mode is None:
+        raise PatchError("HPIPM fix: 'p.hpipm_options.mode = <int>;' not found after the mu0 line")
+    if "d_ocp_qp_ipm_arg_set_default((enum hpipm_mode)" in src:
+        return src  # already patched
+    call = mu0.group("ind") + ARG_DEFAULT_CALL.format(mode=mode.group("mode")) + "\n"
+    return src[: mu0.start()] + call + src[mu0.start():]
+
+
+def patch_stats_and_iterations(src: str, nf: bool) -> str:
+    m = _one(_MAXITER, src, "iteration cap")
+    max_iter = int(m.group("n"))
+    head = ("/* hil: solver statistics and run-time iteration cap (ecu/codegen_patch.py) */\n"
+            "static int hil_qp_status = 0;\nstatic long long hil_qp_iter = 0;\n"
+            "static long long hil_sqp_iter = 0;\n"
+            f"static long long hil_max_iter = {max_iter};\n")
+    src = src[: m.start()] + "    if (iter_count >= hil_max_iter) break;\n" + src[m.end():]
+    i = _one(_HPIPM_SOLVE, src, "QP status hook")
+    hook = ("  if (d.return_status > hil_qp_status || d.return_status < 0) hil_qp_status = d.return_status;\n"
+            "  if (d.iter_count > 0) hil_qp_iter += d.iter_count;\n")
+    src = src[: i + len(_HPIPM_SOLVE)] + hook + src[i + len(_HPIPM_SOLVE):]
+    i = _one(_LOOP, src, "SQP loop")
+    reset = "  hil_qp_status = 0; hil_qp_iter = 0; hil_sqp_iter = 0;\n"
+    loop = _LOOP + ("    if (iter_count >= hil_max_iter) break; /* hil nf patch */\n" if nf else "")
+    src = src[:i] + reset + loop + src[i + len(_LOOP):]
+    i = _one(_COUNTER, src, "SQP counter")
+    src = src[: i + len(_COUNTER)] + "    hil_sqp_iter = iter_count;\n" + src[i + len(_COUNTER):]
+    tail = ("\n/* hil: exported accessors */\n"
+            "void hil_set_max_iter(long long n) { hil_max_iter = n; }\n"
+            "void hil_solver_stats(long long* out) {\n"
+            "  out[0] = hil_qp_status; out[1] = hil_qp_iter; out[2] = hil_sqp_iter; out[3] = hil_max_iter;\n}\n")
+    return head + src + tail
+
+
+def apply_all(src: str, nf: bool = True) -> str:
+    return patch_stats_and_iterations(patch_hpipm_arg_defaults(src), nf=nf)

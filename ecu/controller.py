@@ -1,0 +1,322 @@
+"""The NMPC controllers at run time: the generated C solver called through ctypes.
+
+    ctrl = Controller.load("planar", build_if_missing=True, progress=True)
+    res = ctrl.solve(state, scenario)      # SolveResult
+    angle_rad, torques_nm = ctrl.command(steps_ahead=1)
+
+No CasADi here unless a build is needed (Controller.load -> ecu.codegen.build). Buffers
+are preallocated numpy arrays whose addresses are handed to C once; ctypes releases the
+GIL for the call. A solve whose QP did not converge or whose plan is not finite is never
+used: the last feasible plan stays, and `command(steps_ahead=1+j)` walks along it.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dbc import limits
+from dbc.contract import ScenarioInfo, VehicleState
+from dbc.reference import lane_change_reference
+from ecu import calibration, codegen, layout as L
+from ecu.dugoff import cornering_stiffness
+from ecu.layout import CONTROLLERS
+
+__all__ = ["Controller", "SolveResult", "CONTROLLERS", "STATUS_TEXT"]
+
+# status codes of SolveResult.status: 0..3 are HPIPM's own (hpipm_status), the rest ours
+STATUS_TEXT = {0: "success", 1: "QP max iterations", 2: "QP min step", 3: "QP NaN",
+               10: "solver returned an error", 11: "non-finite plan"}
+
+_DP = ctypes.POINTER(ctypes.c_double)
+
+
+@dataclass
+class SolveResult:
+    ok: bool                  # feasible and finite: this plan is now the one commands come from
+    status: int               # STATUS_TEXT
+    iterations: int           # SQP iterations
+    qp_iterations: int        # HPIPM IPM iterations, summed over the SQP iterations
+    cost: float               # objective at the last linearisation point
+    solve_time_s: float       # wall time of the C call(s)
+    plan_x: np.ndarray        # (N+1, nx) predicted states, ecu.layout order
+    plan_u: np.ndarray        # (N, nc) predicted controls (rates), slacks excluded
+    plan_slack: np.ndarray    # (N, n_slack) soft-constraint slacks (fraction of the limit)
+
+    @property
+    def max_slack(self) -> float:
+        return float(np.max(self.plan_slack)) if self.plan_slack.size else 0.0
+
+
+def check_finite(obj, name: str):
+    """ValueError naming the first NaN/inf field of a contract dataclass."""
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        vals = v if isinstance(v, (tuple, list)) else (v,)
+        for i, e in enumerate(vals):
+            if isinstance(e, (int, float)) and not isinstance(e, bool) and not math.isfinite(e):
+                idx = f"[{i}]" if isinstance(v, (tuple, list)) else ""
+                raise ValueError(f"{name}.{f.name}{idx} is not finite ({e!r}); refusing to solve")
+
+
+class _CSolver:
+    """The generated function `solver(arg, res, iw, w, mem)` with preallocated buffers."""
+
+    def __init__(self, so_path: Path, lay: L.Layout):
+        self.lib = ctypes.CDLL(str(so_path))
+        lib = self.lib
+        lib.solver.restype = ctypes.c_int
+        lib.solver.argtypes = [ctypes.POINTER(ctypes.c_void_p), ctypes.POINTER(ctypes.c_void_p),
+                               ctypes.POINTER(ctypes.c_longlong), _DP, ctypes.c_int]
+        lib.solver_work.argtypes = [ctypes.POINTER(ctypes.c_longlong)] * 4
+        lib.solver_checkout.restype = ctypes.c_int
+        lib.hil_solver_stats.argtypes = [ctypes.POINTER(ctypes.c_longlong)]
+        lib.hil_set_max_iter.argtypes = [ctypes.c_longlong]
+        if lib.solver_casadi_int_size() != 8:
+            raise RuntimeError("generated code uses a casadi_int that is not 64 bit")
+        sz = [ctypes.c_longlong() for _ in range(4)]
+        if lib.solver_work(*[ctypes.byref(s) for s in sz]):
+            raise RuntimeError("solver_work failed")
+        n_arg, n_res, n_iw, n_w = (s.value for s in sz)
+        lib.solver_incref()
+        self.mem = lib.solver_checkout()
+        if self.mem < 0:
+            raise RuntimeError(f"{so_path}: no free solver memory (library loaded twice in one process?)")
+        nw, ng, np_ = lay.nw, lay.ng, lay.np
+        self.x0, self.p = np.zeros(nw), np.zeros(np_)
+        self.lbx, self.ubx = np.zeros(nw), np.zeros(nw)
+        self.lbg, self.ubg = np.zeros(ng), np.zeros(ng)
+        self.lam_x0, self.lam_g0 = np.zeros(nw), np.zeros(ng)
+        self.x, self.f, self.g = np.zeros(nw), np.zeros(1), np.zeros(ng)
+        self.lam_x, self.lam_g = np.zeros(nw), np.zeros(ng)
+        self.iw = np.zeros(max(n_iw, 1), dtype=np.int64)
+        self.w = np.zeros(max(n_w, 1))
+        self.arg = (ctypes.c_void_p * max(n_arg, 8))()
+        self.res = (ctypes.c_void_p * max(n_res, 6))()
+        for i, a in enumerate((self.x0, self.p, self.lbx, self.ubx, self.lbg, self.ubg, self.lam_x0, self.lam_g0)):
+            self.arg[i] = a.ctypes.data
+        for i, a in enumerate((self.x, self.f, self.g, self.lam_x, self.lam_g)):
+            self.res[i] = a.ctypes.data
+        self.res[5] = None  # lam_p not wanted
+        self._iw_p = self.iw.ctypes.data_as(ctypes.POINTER(ctypes.c_longlong))
+        self._w_p = self.w.ctypes.data_as(_DP)
+        self._stats = (ctypes.c_longlong * 4)()
+        for i in range(lib.solver_n_in()):
+            sp = lib.solver_sparsity_in
+            sp.restype = ctypes.POINTER(ctypes.c_longlong)
+            s = sp(i)
+            if s[0] != (nw, np_, nw, nw, ng, ng, nw, ng)[i] or s[1] != 1:
+                raise RuntimeError(f"{so_path}: input {i} has shape {s[0]}x{s[1]}, layout says otherwise")
+
+    def set_max_iter(self, n: int):
+        self.lib.hil_set_max_iter(int(n))
+
+    def __call__(self):
+        """-> (return code, qp status, qp iterations, sqp iterations, wall time [s])."""
+        t0 = time.perf_counter()
+        rc = self.lib.solver(self.arg, self.res, self._iw_p, self._w_p, self.mem)
+        dt = time.perf_counter() - t0
+        self.lib.hil_solver_stats(self._stats)
+        return rc, int(self._stats[0]), int(self._stats[1]), int(self._stats[2]), dt
+
+
+class Controller:
+    """One NMPC (planar, nl-bicycle or lin-bicycle) with its warm start and last feasible plan."""
+
+    def __init__(self, name: str, so_path: Path):
+        self.name = name
+        self.layout = L.layout(name)
+        self.vehicle = calibration.load_vehicle()
+        self.tuning = calibration.load_tuning()
+        self.so_path = Path(so_path)
+        self._c = _CSolver(self.so_path, self.layout)
+        lay = self.layout
+        self._lbw, self._ubw = lay.w_bounds()
+        self._lbg, self._ubg = lay.g_bounds()
+        self._c.lbg[:] = self._lbg
+        self._c.ubg[:] = self._ubg
+        self._xlb, self._xub = lay.state_bounds()
+        self._steps = np.arange(1, lay.N + 1)
+        self._second_below_s = float(self.tuning.solver.get("second_iteration_below_s", 0.0))
+        self._vx_weight = float(self.tuning.weights["vx_prebrake"]) if lay.has_brakes else 0.0
+        self.reset()
+
+    # --- construction -------------------------------------------------------------------
+    @classmethod
+    def load(cls, name: str, build_if_missing: bool = True, progress: bool = True) -> "Controller":
+        so = codegen.library_path(name)
+        if not so.exists():
+            if not build_if_missing:
+                raise FileNotFoundError(f"no solver built for {name!r} at {so}; run `python -m ecu.codegen {name}`")
+            so = codegen.build(name, progress=progress)
+        return cls(name, so)
+
+    def meta(self) -> dict:
+        return json.loads((self.so_path.parent / "meta.json").read_text())
+
+    # --- state ----------------------------------------------------------------------------
+    def reset(self):
+        """Forget the warm start, the last feasible plan and the issued command."""
+        self._warm = None            # (w, lam_x, lam_g) of the last solve used for warm start
+        self._plan_x = None
+        self._plan_u = None
+        self._issued_tb = None       # brake torques of the last command issued (Tb_cal memory)
+        self.plan_age = 0            # solves since the last feasible plan
+
+    @property
+    def has_plan(self) -> bool:
+        return self._plan_x is not None
+
+    # --- problem data ------------------------------------------------------------------
+    def measured_x0(self, st: VehicleState) -> np.ndarray:
+        x = np.empty(self.layout.nx)
+        x[:7] = (st.vx_mps, st.vy_mps, st.yaw_rate_radps, st.yaw_rad, st.x_m, st.y_m, st.road_wheel_angle_rad)
+        if self.layout.has_brakes:
+            x[7:11] = st.brake_torque_nm
+            x[11:15] = st.brake_torque_nm if self._issued_tb is None else self._issued_tb
+        return np.clip(x, self._xlb, self._xub)
+
+    def parameters(self, st: VehicleState, sc: ScenarioInfo, out: np.ndarray | None = None) -> np.ndarray:
+        p = np.zeros(self.layout.np) if out is None else out
+        veh = self.vehicle
+        vx = max(st.vx_mps, limits.SPEED_MIN_MPS)
+        if self.name == "lin-bicycle":
+            p[L.P_CALPHA:L.P_CALPHA + 4] = (veh.c_alpha_front_npr,) * 2 + (veh.c_alpha_rear_npr,) * 2
+        else:
+            p[L.P_CALPHA:L.P_CALPHA + 4] = cornering_stiffness(
+                veh, sc.mu_nominal, vx, st.vy_mps, st.yaw_rate_radps, st.road_wheel_angle_rad,
+                st.wheel_speed_radps, st.ax_mps2, st.ay_mps2, bicycle=self.name != "planar")
+        p[L.P_DRIVE] = st.drive_torque_nm
+        p[L.P_MU] = sc.mu_nominal
+        xs = st.x_m + vx * L.TS * self._steps
+        y, psi, r = lane_change_reference(xs, vx, sc.ref_amplitude_m, sc.ref_slope_per_m, sc.ref_inflection_x_m)
+        p[L.P_YREF:L.P_YREF + L.N] = y
+        p[L.P_PSIREF:L.P_PSIREF + L.N] = psi
+        p[L.P_RREF:L.P_RREF + L.N] = r
+        # pre-braking: v_ref(t) = v - a t, written in position (v^2 = v0^2 - 2 a s) so it is a
+        # pure function of where the car is, like the lateral reference
+        pre = (sc.prebrake_decel_mps2 > 0.0) & (xs >= sc.prebrake_start_x_m) & (xs < sc.trigger_x_m)
+        s = np.maximum(xs - sc.prebrake_start_x_m, 0.0)
+        vref = np.sqrt(np.maximum(sc.speed_set_mps ** 2 - 2.0 * sc.prebrake_decel_mps2 * s, limits.SPEED_MIN_MPS ** 2))
+        p[L.P_VXREF:L.P_VXREF + L.N] = np.where(pre, vref, vx)
+        p[L.P_VXW:L.P_VXW + L.N] = np.where(pre, self._vx_weight, 0.0)
+        in_window = sc.prebrake_decel_mps2 > 0.0 and sc.prebrake_start_x_m <= st.x_m < sc.trigger_x_m
+        p[L.P_IBD] = 1.0 if (in_window and self.layout.has_brakes) else 0.0
+        return p
+
+    def _initial_guess(self, x0: np.ndarray):
+        lay = self.layout
+        if self._warm is None:
+            X = np.tile(x0, (lay.N + 1, 1))
+            k = np.arange(lay.N + 1)
+            X[:, 4] = x0[4] + x0[0] * L.TS * k * math.cos(x0[3])
+            X[:, 5] = x0[5] + x0[0] * L.TS * k * math.sin(x0[3])
+            U = np.zeros((lay.N, lay.nu))
+            return lay.join(X, U), np.zeros(lay.nw), np.zeros(lay.ng)
+        w, lam_x, lam_g = self._warm
+        X, U = lay.split(w)
+        Xs = np.vstack([X[1:], X[-1:]])
+        Us = np.vstack([U[1:], U[-1:]])
+        Us[0, lay.nc:] = 0.0
+        Xs[0] = x0
+        lX, lU = lay.split(lam_x)
+        lam_xs = lay.join(np.vstack([lX[1:], lX[-1:]]), np.vstack([lU[1:], lU[-1:]]))
+        # g = [gap_0, (gap_k, path_k) for k = 1..N-1]: block i belongs to stage i+1
+        nx, npth = lay.nx, lay.npath
+        blocks = lam_g[nx:].reshape(lay.N - 1, nx + npth)
+        lam_gs = np.empty_like(lam_g)
+        lam_gs[:nx] = blocks[0, :nx]
+        new_blocks = lam_gs[nx:].reshape(lay.N - 1, nx + npth)
+        new_blocks[:-1] = blocks[1:]
+        new_blocks[-1] = blocks[-1]
+        return lay.join(Xs, Us), lam_xs, lam_gs
+
+    # --- solving --------------------------------------------------------------------------
+    def solve(self, state: VehicleState, scenario: ScenarioInfo) -> SolveResult:
+        check_finite(state, "state")
+        check_finite(scenario, "scenario")
+        lay, c = self.layout, self._c
+        x0 = self.measured_x0(state)
+        self.parameters(state, scenario, out=c.p)
+        w0, lx0, lg0 = self._initial_guess(x0)
+        c.x0[:] = w0
+        c.lam_x0[:] = lx0
+        c.lam_g0[:] = lg0
+        c.lbx[:] = self._lbw
+        c.ubx[:] = self._ubw
+        c.lbx[:lay.nx] = x0
+        c.ubx[:lay.nx] = x0
+        rc, qp_status, qp_iter, sqp_iter, dt = c()
+        if rc == 0 and qp_status == 0 and self._second_below_s > 0.0 and dt < self._second_below_s:
+            c.x0[:] = c.x
+            c.lam_x0[:] = c.lam_x
+            c.lam_g0[:] = c.lam_g
+            rc2, qs2, qi2, si2, dt2 = c()
+            rc, qp_status, qp_iter, sqp_iter, dt = rc2, qs2, qp_iter + qi2, sqp_iter + si2, dt + dt2
+        return self._finish(rc, qp_status, qp_iter, sqp_iter, dt)
+
+    def _finish(self, rc, qp_status, qp_iter, sqp_iter, dt) -> SolveResult:
+        lay, c = self.layout, self._c
+        finite = bool(np.all(np.isfinite(c.x)) and np.isfinite(c.f[0]))
+        status = 10 if rc != 0 else (qp_status if qp_status != 0 else (0 if finite else 11))
+        if status == 0 and not finite:
+            status = 11
+        ok = status == 0
+        X, U = lay.split(c.x.copy())
+        if ok:
+            self._plan_x, self._plan_u = X, U
+            self._warm = (c.x.copy(), c.lam_x.copy(), c.lam_g.copy())
+            self.plan_age = 0
+        else:
+            self.plan_age += 1
+            if self._plan_x is not None:
+                # warm start the next solve from the last feasible plan, shifted to now
+                w = lay.join(self._plan_x, self._plan_u)
+                for _ in range(self.plan_age - 1):
+                    Xp, Up = lay.split(w)
+                    w = lay.join(np.vstack([Xp[1:], Xp[-1:]]), np.vstack([Up[1:], Up[-1:]]))
+                self._warm = (w, np.zeros(lay.nw), np.zeros(lay.ng))
+            else:
+                self._warm = None
+        return SolveResult(ok=ok, status=int(status), iterations=int(sqp_iter), qp_iterations=int(qp_iter),
+                           cost=float(c.f[0]), solve_time_s=dt, plan_x=X, plan_u=U[:, :lay.nc].copy(),
+                           plan_slack=U[:, lay.nc:].copy())
+
+    def command(self, steps_ahead: int = 1):
+        """(road_wheel_angle_cmd_rad, (Tb_fl, Tb_fr, Tb_rl, Tb_rr) [N m]) from the last feasible plan.
+
+        steps_ahead=1 is plan state x_1 (the setpoint for the coming cycle); it is clamped
+        to 1..N. The torques become the Tb_cal memory of the next solve.
+        """
+        if self._plan_x is None:
+            raise RuntimeError("no feasible plan yet (call solve() first)")
+        k = min(max(int(steps_ahead), 1), self.layout.N)
+        xk = self._plan_x[k]
+        angle = float(np.clip(xk[6], -limits.ROAD_WHEEL_ANGLE_MAX_RAD, limits.ROAD_WHEEL_ANGLE_MAX_RAD))
+        if self.layout.has_brakes:
+            tb = tuple(float(np.clip(xk[11 + j], 0.0, limits.BRAKE_TORQUE_MAX_NM[j])) for j in range(4))
+        else:
+            tb = (0.0, 0.0, 0.0, 0.0)
+        self._issued_tb = np.array(tb) if self.layout.has_brakes else None
+        return angle, tb
+
+    # --- for tests and tools ---------------------------------------------------------------
+    def iterate_in_place(self, n_iter: int) -> SolveResult:
+        """Re-run the solver from its own last output (no shift) with an SQP cap of n_iter."""
+        c = self._c
+        c.x0[:] = c.x
+        c.lam_x0[:] = c.lam_x
+        c.lam_g0[:] = c.lam_g
+        c.set_max_iter(n_iter)
+        try:
+            rc, qs, qi, si, dt = c()
+        finally:
+            c.set_max_iter(int(self.tuning.solver["sqp_max_iter"]))
+        return self._finish(rc, qs, qi, si, dt)

@@ -1,0 +1,158 @@
+"""The optimal control problems (CasADi, build time only).
+
+One function builds the NLP of any of the three controllers in the stage-wise shape of
+ecu.layout; `sqp_rti_solver` wraps it in the SQP-RTI + HPIPM solver that ecu.codegen
+turns into C, `reference_solver` in IPOPT for the tests.
+
+Constraints (paper (7)-(18)):
+  hard (bounds): speed (7), steering angle (10) and rate (11), brake torque (13)-(14) on
+    both actual and commanded torque, brake torque rate (15)-(16) on the commanded rate.
+    These can always be met: they are boxes on states the controls drive directly, and
+    the runtime clamps the measured x_0 into them.
+  soft (slack s >= 0, cost l1*s + l2*s^2 per stage; 1.0 = 100 % of the limit):
+    s_stability: sideslip beta = vy/vx (8) and its rate (9);
+    s_friction:  g-g diagram (12) and the four Kamm circles (17) with load transfer (22)-(23);
+    s_ibd:       ideal brake distribution (18), switched by the parameter ibd_on (1 only in
+                 straight-line pre-braking).
+  These depend on the state the vehicle is already in (a measured beta, a friction
+  demand the tyres cannot meet any more), so hard versions could make the QP infeasible.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+
+from dbc import limits
+from ecu import layout as L
+from ecu.calibration import Tuning, Vehicle, load_tuning, load_vehicle
+from ecu.models import MODELS
+
+G = limits.GRAVITY_MPS2
+IBD_TORQUE_SCALE_NM = 1000.0
+
+
+def _rk4(f, x, u, p, h, substeps):
+    dt = h / substeps
+    for _ in range(substeps):
+        k1 = f(x, u, p)
+        k2 = f(x + 0.5 * dt * k1, u, p)
+        k3 = f(x + 0.5 * dt * k2, u, p)
+        k4 = f(x + dt * k3, u, p)
+        x = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
+def _path_rows(lay: L.Layout, aux, x, u, p, veh: Vehicle):
+    vx, vy = x[0], x[1]
+    s = [u[lay.nc + j] for j in range(len(lay.slacks))]
+    mu = p[L.P_MU]
+    beta = vy / vx
+    beta_rate = (aux["vy_dot"] * vx - vy * aux["vx_dot"]) / vx ** 2
+    rows = [(beta / limits.SIDESLIP_MAX_RAD) ** 2 - 1 - s[0],
+            (beta_rate / limits.SIDESLIP_RATE_MAX_RADPS) ** 2 - 1 - s[0],
+            (aux["ax"] ** 2 + aux["ay"] ** 2) / (mu * G) ** 2 - 1 - s[1]]
+    if lay.has_brakes:
+        for j in range(4):
+            fz0 = aux["fz0"][j]
+            rows.append((aux["fx"][j] ** 2 + aux["fy"][j] ** 2) / (mu * fz0) ** 2
+                        - (aux["fz"][j] / fz0) ** 2 - s[1])
+        # (18) rear/(front+eps) <= phi/(1-phi), phi = l_f/L + h a_x/(g L), cleared of the division
+        phi = veh.lf_m / veh.wheelbase_m + veh.cg_height_m * aux["ax"] / (G * veh.wheelbase_m)
+        front = x[7] + x[8] + veh.ibd_epsilon_nm
+        rear = x[9] + x[10]
+        rows.append(p[L.P_IBD] * (rear * (1 - phi) - phi * front) / IBD_TORQUE_SCALE_NM - s[2])
+    assert len(rows) == lay.npath
+    return rows
+
+
+def _stage_residuals(lay: L.Layout, x, p, k, w: dict, scale=1.0, y_weight=None):
+    wy = w["y"] if y_weight is None else y_weight
+    res = [ca.sqrt(wy * scale) * (x[5] - p[L.P_YREF + k - 1]),
+           ca.sqrt(w["psi"] * scale) * (x[3] - p[L.P_PSIREF + k - 1]),
+           ca.sqrt(w["yaw_rate"] * scale) * (x[2] - p[L.P_RREF + k - 1]),
+           ca.sqrt(w["road_wheel_angle"] * scale) * x[6],
+           ca.sqrt(w["vy"] * scale) * x[1],
+           ca.sqrt(p[L.P_VXW + k - 1] * scale) * (x[0] - p[L.P_VXREF + k - 1])]
+    if lay.has_brakes:
+        res += [ca.sqrt(w["brake_torque_act"] * scale) * x[7 + j] for j in range(4)]
+        res += [ca.sqrt(w["brake_torque_cal"] * scale) * x[11 + j] for j in range(4)]
+    return res
+
+
+def build_nlp(name: str, veh: Vehicle | None = None, tun: Tuning | None = None):
+    """dict(w, p, f, g, hess_gn, layout): the NLP of controller `name`, stage-wise."""
+    veh = veh or load_vehicle()
+    tun = tun or load_tuning()
+    lay = L.layout(name)
+    model = MODELS[name]
+    w = tun.weights
+    xs = ca.SX.sym("x", lay.nx)
+    us = ca.SX.sym("u", lay.nu)
+    ps = ca.SX.sym("p", lay.np)
+    xdot, aux = model(xs, us, ps, veh)
+    f_ode = ca.Function("f_ode", [xs, us, ps], [xdot])
+    x_next = _rk4(f_ode, xs, us, ps, L.TS, int(tun.solver["integrator_substeps"]))
+    F = ca.Function("F", [xs, us, ps], [x_next])
+    path = ca.Function("path", [xs, us, ps], [ca.vertcat(*_path_rows(lay, aux, xs, us, ps, veh))])
+
+    W = ca.MX.sym("w", lay.nw)
+    P = ca.MX.sym("p", lay.np)
+    X = [W[lay.x_index(k): lay.x_index(k) + lay.nx] for k in range(lay.N + 1)]
+    U = [W[lay.u_index(k): lay.u_index(k) + lay.nu] for k in range(lay.N)]
+    g, res, lin = [], [], 0
+    for k in range(lay.N):
+        g.append(X[k + 1] - F(X[k], U[k], P))
+        if k > 0:
+            g.append(path(X[k], U[k], P))
+            res += _stage_residuals(lay, X[k], P, k, w)
+        res.append(ca.sqrt(w["road_wheel_rate"]) * U[k][0])
+        if lay.has_brakes:
+            res += [ca.sqrt(w["brake_torque_rate"]) * U[k][1 + j] for j in range(4)]
+        sl = U[k][lay.nc:]
+        res.append(ca.sqrt(tun.soft_l2) * sl)
+        lin = lin + tun.soft_l1 * ca.sum1(sl)
+    res += _stage_residuals(lay, X[lay.N], P, lay.N, w, scale=w["terminal_scale"], y_weight=w["terminal_y"])
+    r = ca.vertcat(*res)
+    f = ca.sumsqr(r) + lin
+    g = ca.vertcat(*g)
+    Jr = ca.jacobian(r, W)
+    lam_f = ca.MX.sym("lam_f")
+    lam_g = ca.MX.sym("lam_g", lay.ng)
+    hess_gn = ca.Function("nlp_hess_l", [W, P, lam_f, lam_g], [ca.triu(2 * lam_f * ca.mtimes(Jr.T, Jr))],
+                          ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+    assert g.shape[0] == lay.ng
+    return dict(w=W, p=P, f=f, g=g, hess_gn=hess_gn, layout=lay, F=F, path=path, residuals=r)
+
+
+def sqp_rti_solver(name: str, veh: Vehicle | None = None, tun: Tuning | None = None, fname: str = "solver"):
+    """The SQP-RTI + HPIPM nlpsol that ecu.codegen generates (perf-probe recipe step 5)."""
+    tun = tun or load_tuning()
+    nlp = build_nlp(name, veh, tun)
+    lay = nlp["layout"]
+    s = tun.solver
+    tol = float(s["hpipm_tol"])
+    opts = {
+        "qpsol": "hpipm", "max_iter": int(s["sqp_max_iter"]), "max_iter_ls": 0,
+        "hess_lag": nlp["hess_gn"], "calc_lam_p": False, "expand": bool(s["expand"]),
+        "print_header": False, "print_iteration": False, "print_status": False, "print_time": False,
+        "error_on_fail": False,
+        "qpsol_options": {
+            "N": lay.N, "nx": [lay.nx] * (lay.N + 1), "nu": [lay.nu] * lay.N + [0],
+            "ng": [0] + [lay.npath] * (lay.N - 1) + [0], "error_on_fail": False,
+            "hpipm": {"mode": s["hpipm_mode"], "iter_max": int(s["hpipm_iter_max"]),
+                      "res_g_max": tol, "res_b_max": tol, "res_d_max": tol, "res_m_max": tol,
+                      "warm_start": 0},
+        },
+    }
+    solver = ca.nlpsol(fname, "sqpmethod", {"x": nlp["w"], "p": nlp["p"], "f": nlp["f"], "g": nlp["g"]}, opts)
+    return solver, nlp
+
+
+def reference_solver(name: str, veh: Vehicle | None = None, tun: Tuning | None = None):
+    """The same NLP solved to convergence by IPOPT (exact Hessian), for the tests."""
+    nlp = build_nlp(name, veh, tun)
+    opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-10,
+            "ipopt.acceptable_tol": 1e-8, "ipopt.max_iter": 500, "ipopt.sb": "yes"}
+    solver = ca.nlpsol("ref_" + name.replace("-", "_"), "ipopt",
+                       {"x": nlp["w"], "p": nlp["p"], "f": nlp["f"], "g": nlp["g"]}, opts)
+    return solver, nlp
