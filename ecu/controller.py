@@ -16,6 +16,8 @@ import ctypes
 import dataclasses
 import json
 import math
+import os
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,8 +48,8 @@ class SolveResult:
     qp_iterations: int        # HPIPM IPM iterations, summed over the SQP iterations
     cost: float               # objective at the last linearisation point
     solve_time_s: float       # wall time of the C call(s)
-    plan_x: np.ndarray        # (N+1, nx) predicted states, ecu.layout order
-    plan_u: np.ndarray        # (N, nc) predicted controls (rates), slacks excluded
+    plan_x: np.ndarray        # (N+1, nx) predicted states, ecu.layout order (brake torques in N m)
+    plan_u: np.ndarray        # (N, nc) predicted controls (rates; brake rates in N m/s), slacks excluded
     plan_slack: np.ndarray    # (N, n_slack) soft-constraint slacks (fraction of the limit)
 
     @property
@@ -69,8 +71,10 @@ def check_finite(obj, name: str):
 class _CSolver:
     """The generated function `solver(arg, res, iw, w, mem)` with preallocated buffers."""
 
+    _loaded: set = set()   # libraries already holding their one memory slot in this process
+
     def __init__(self, so_path: Path, lay: L.Layout):
-        self.lib = ctypes.CDLL(str(so_path))
+        self.lib = self._dlopen(Path(so_path))
         lib = self.lib
         lib.solver.restype = ctypes.c_int
         lib.solver.argtypes = [ctypes.POINTER(ctypes.c_void_p), ctypes.POINTER(ctypes.c_void_p),
@@ -114,6 +118,21 @@ class _CSolver:
             s = sp(i)
             if s[0] != (nw, np_, nw, nw, ng, ng, nw, ng)[i] or s[1] != 1:
                 raise RuntimeError(f"{so_path}: input {i} has shape {s[0]}x{s[1]}, layout says otherwise")
+
+    @classmethod
+    def _dlopen(cls, so_path: Path):
+        """The generated code has one memory slot per loaded library (CASADI_MAX_NUM_THREADS
+        1): a second controller of the same kind in one process loads a private copy."""
+        key = str(so_path.resolve())
+        if key not in cls._loaded:
+            cls._loaded.add(key)
+            return ctypes.CDLL(key)
+        with tempfile.NamedTemporaryFile(suffix=".so", prefix="hil-solver-", delete=False) as f:
+            f.write(so_path.read_bytes())
+        try:
+            return ctypes.CDLL(f.name)
+        finally:
+            os.unlink(f.name)   # the mapping stays valid after unlinking
 
     def set_max_iter(self, n: int):
         self.lib.hil_set_max_iter(int(n))
@@ -179,8 +198,9 @@ class Controller:
         x = np.empty(self.layout.nx)
         x[:7] = (st.vx_mps, st.vy_mps, st.yaw_rate_radps, st.yaw_rad, st.x_m, st.y_m, st.road_wheel_angle_rad)
         if self.layout.has_brakes:
-            x[7:11] = st.brake_torque_nm
-            x[11:15] = st.brake_torque_nm if self._issued_tb is None else self._issued_tb
+            kn = L.TORQUE_SCALE_NM
+            x[7:11] = np.clip(np.asarray(st.brake_torque_nm, float), 0.0, limits.BRAKE_TORQUE_MAX_NM) / kn
+            x[11:15] = (x[7:11] * kn if self._issued_tb is None else self._issued_tb) / kn
         return np.clip(x, self._xlb, self._xub)
 
     def parameters(self, st: VehicleState, sc: ScenarioInfo, out: np.ndarray | None = None) -> np.ndarray:
@@ -285,8 +305,12 @@ class Controller:
                 self._warm = (w, np.zeros(lay.nw), np.zeros(lay.ng))
             else:
                 self._warm = None
+        Xo, Uo = X.copy(), U[:, :lay.nc].copy()
+        if lay.has_brakes:
+            Xo[:, 7:15] *= L.TORQUE_SCALE_NM
+            Uo[:, 1:5] *= L.TORQUE_SCALE_NM
         return SolveResult(ok=ok, status=int(status), iterations=int(sqp_iter), qp_iterations=int(qp_iter),
-                           cost=float(c.f[0]), solve_time_s=dt, plan_x=X, plan_u=U[:, :lay.nc].copy(),
+                           cost=float(c.f[0]), solve_time_s=dt, plan_x=Xo, plan_u=Uo,
                            plan_slack=U[:, lay.nc:].copy())
 
     def command(self, steps_ahead: int = 1):
@@ -301,7 +325,8 @@ class Controller:
         xk = self._plan_x[k]
         angle = float(np.clip(xk[6], -limits.ROAD_WHEEL_ANGLE_MAX_RAD, limits.ROAD_WHEEL_ANGLE_MAX_RAD))
         if self.layout.has_brakes:
-            tb = tuple(float(np.clip(xk[11 + j], 0.0, limits.BRAKE_TORQUE_MAX_NM[j])) for j in range(4))
+            tb = tuple(float(np.clip(xk[11 + j] * L.TORQUE_SCALE_NM, 0.0, limits.BRAKE_TORQUE_MAX_NM[j]))
+                       for j in range(4))
         else:
             tb = (0.0, 0.0, 0.0, 0.0)
         self._issued_tb = np.array(tb) if self.layout.has_brakes else None

@@ -35,12 +35,19 @@ PLANAR_STATES = ("vx", "vy", "r", "psi", "x", "y", "delta",
 BICYCLE_STATES = PLANAR_STATES[:7]
 PLANAR_CONTROLS = ("d_delta", "d_tb_fl", "d_tb_fr", "d_tb_rl", "d_tb_rr")
 BICYCLE_CONTROLS = ("d_delta",)
-PLANAR_SLACKS = ("s_stability", "s_friction", "s_ibd")
-BICYCLE_SLACKS = ("s_stability", "s_friction")
+# One slack per stage relaxes all soft rows of that stage (an L-infinity relaxation in
+# units of "fraction of the limit"). One slack, not one per group, because every extra
+# control widens HPIPM's Riccati blocks and costs ~10 % of the solve time each.
+PLANAR_SLACKS = ("s_soft",)
+BICYCLE_SLACKS = ("s_soft",)
 # soft path rows per stage, and which slack relaxes each
-PLANAR_PATH = (("beta", 0), ("beta_rate", 0), ("gg", 1),
-               ("kamm_fl", 1), ("kamm_fr", 1), ("kamm_rl", 1), ("kamm_rr", 1), ("ibd", 2))
-BICYCLE_PATH = (("beta", 0), ("beta_rate", 0), ("gg", 1))
+PLANAR_PATH = (("beta", 0), ("beta_rate", 0), ("gg", 0),
+               ("kamm_fl", 0), ("kamm_fr", 0), ("kamm_rl", 0), ("kamm_rr", 0), ("ibd", 0))
+BICYCLE_PATH = (("beta", 0), ("beta_rate", 0), ("gg", 0))
+# Brake torques inside the OCP are in kN m (rates kN m/s): keeps the IPM's primal and
+# dual scales within a few decades of the other states (N m made HPIPM take 2x the
+# iterations). The controller converts at its boundary.
+TORQUE_SCALE_NM = 1000.0
 
 # parameter offsets
 P_CALPHA = 0
@@ -127,9 +134,11 @@ class Layout:
         lb[0], ub[0] = limits.SPEED_MIN_MPS, limits.SPEED_MAX_MPS          # (7)
         lb[6], ub[6] = -limits.ROAD_WHEEL_ANGLE_MAX_RAD, limits.ROAD_WHEEL_ANGLE_MAX_RAD  # (10)
         if self.has_brakes:                                                  # (13)-(14)
+            # on the commanded torque only: the actual torque follows it through a
+            # first-order lag, a convex combination of values in [0, max], so a box on
+            # it is redundant (and would only add active bounds to the IPM)
             for j, tmax in enumerate(limits.BRAKE_TORQUE_MAX_NM):
-                lb[7 + j], ub[7 + j] = 0.0, tmax
-                lb[11 + j], ub[11 + j] = 0.0, tmax
+                lb[11 + j], ub[11 + j] = 0.0, tmax / TORQUE_SCALE_NM
         return lb, ub
 
     def control_bounds(self):
@@ -140,7 +149,7 @@ class Layout:
             # (15)-(16) on the commanded torque rate: the first-order lag then keeps the
             # actual torque rate within the same bound (its step response is monotone).
             for j, rmax in enumerate(limits.BRAKE_TORQUE_RATE_MAX_NMPS):
-                lb[1 + j], ub[1 + j] = -rmax, rmax
+                lb[1 + j], ub[1 + j] = -rmax / TORQUE_SCALE_NM, rmax / TORQUE_SCALE_NM
         return lb, ub
 
     def w_bounds(self):

@@ -30,7 +30,8 @@ def _unpack_p(p):
 
 def planar(x, u, p, veh: Vehicle):
     vx, vy, r, psi, _xp, _yp, delta = (x[i] for i in range(7))
-    tb_act = [x[7 + j] for j in range(4)]
+    # brake torques are in kN m inside the OCP (ecu.layout.TORQUE_SCALE_NM)
+    tb_act = [L.TORQUE_SCALE_NM * x[7 + j] for j in range(4)]
     tb_cal = [x[11 + j] for j in range(4)]
     d_delta = u[0]
     d_tb = [u[1 + j] for j in range(4)]
@@ -61,7 +62,7 @@ def planar(x, u, p, veh: Vehicle):
         vx * ca.cos(psi) - vy * ca.sin(psi),
         vx * ca.sin(psi) + vy * ca.cos(psi),
         d_delta,
-        *[(tb_cal[j] - tb_act[j]) / lag[j] for j in range(4)],
+        *[(tb_cal[j] - x[7 + j]) / lag[j] for j in range(4)],
         *d_tb)
 
     ax = vx_dot - vy * r

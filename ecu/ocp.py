@@ -9,11 +9,13 @@ Constraints (paper (7)-(18)):
     both actual and commanded torque, brake torque rate (15)-(16) on the commanded rate.
     These can always be met: they are boxes on states the controls drive directly, and
     the runtime clamps the measured x_0 into them.
-  soft (slack s >= 0, cost l1*s + l2*s^2 per stage; 1.0 = 100 % of the limit):
-    s_stability: sideslip beta = vy/vx (8) and its rate (9);
-    s_friction:  g-g diagram (12) and the four Kamm circles (17) with load transfer (22)-(23);
-    s_ibd:       ideal brake distribution (18), switched by the parameter ibd_on (1 only in
-                 straight-line pre-braking).
+  soft (one slack s_k >= 0 per stage k = 1..N-1 relaxing all rows of that stage, cost
+    l1*s + l2*s^2; rows normalised so 1.0 = 100 % of the limit):
+    sideslip beta = vy/vx (8) and its rate (9), as (beta/beta_max)^2 <= 1 + s;
+    g-g diagram (12);
+    the four Kamm circles (17) with the load transfer (22)-(23);
+    ideal brake distribution (18), multiplied by the parameter ibd_on (1 only in
+    straight-line pre-braking, so the row reads 0 <= s otherwise).
   These depend on the state the vehicle is already in (a measured beta, a friction
   demand the tyres cannot meet any more), so hard versions could make the QP infeasible.
 """
@@ -28,7 +30,7 @@ from ecu.calibration import Tuning, Vehicle, load_tuning, load_vehicle
 from ecu.models import MODELS
 
 G = limits.GRAVITY_MPS2
-IBD_TORQUE_SCALE_NM = 1000.0
+IBD_TORQUE_SCALE_NM = 1000.0   # the row's unit; torques are already in kN m in the OCP
 
 
 def _rk4(f, x, u, p, h, substeps):
@@ -44,23 +46,24 @@ def _rk4(f, x, u, p, h, substeps):
 
 def _path_rows(lay: L.Layout, aux, x, u, p, veh: Vehicle):
     vx, vy = x[0], x[1]
-    s = [u[lay.nc + j] for j in range(len(lay.slacks))]
+    s = [u[lay.nc + slack] for _row, slack in lay.path]
     mu = p[L.P_MU]
     beta = vy / vx
     beta_rate = (aux["vy_dot"] * vx - vy * aux["vx_dot"]) / vx ** 2
     rows = [(beta / limits.SIDESLIP_MAX_RAD) ** 2 - 1 - s[0],
-            (beta_rate / limits.SIDESLIP_RATE_MAX_RADPS) ** 2 - 1 - s[0],
-            (aux["ax"] ** 2 + aux["ay"] ** 2) / (mu * G) ** 2 - 1 - s[1]]
+            (beta_rate / limits.SIDESLIP_RATE_MAX_RADPS) ** 2 - 1 - s[1],
+            (aux["ax"] ** 2 + aux["ay"] ** 2) / (mu * G) ** 2 - 1 - s[2]]
     if lay.has_brakes:
         for j in range(4):
             fz0 = aux["fz0"][j]
             rows.append((aux["fx"][j] ** 2 + aux["fy"][j] ** 2) / (mu * fz0) ** 2
-                        - (aux["fz"][j] / fz0) ** 2 - s[1])
+                        - (aux["fz"][j] / fz0) ** 2 - s[3 + j])
         # (18) rear/(front+eps) <= phi/(1-phi), phi = l_f/L + h a_x/(g L), cleared of the division
         phi = veh.lf_m / veh.wheelbase_m + veh.cg_height_m * aux["ax"] / (G * veh.wheelbase_m)
-        front = x[7] + x[8] + veh.ibd_epsilon_nm
-        rear = x[9] + x[10]
-        rows.append(p[L.P_IBD] * (rear * (1 - phi) - phi * front) / IBD_TORQUE_SCALE_NM - s[2])
+        ts = L.TORQUE_SCALE_NM / IBD_TORQUE_SCALE_NM
+        front = ts * (x[7] + x[8]) + veh.ibd_epsilon_nm / IBD_TORQUE_SCALE_NM
+        rear = ts * (x[9] + x[10])
+        rows.append(p[L.P_IBD] * (rear * (1 - phi) - phi * front) - s[7])
     assert len(rows) == lay.npath
     return rows
 
@@ -74,8 +77,9 @@ def _stage_residuals(lay: L.Layout, x, p, k, w: dict, scale=1.0, y_weight=None):
            ca.sqrt(w["vy"] * scale) * x[1],
            ca.sqrt(p[L.P_VXW + k - 1] * scale) * (x[0] - p[L.P_VXREF + k - 1])]
     if lay.has_brakes:
-        res += [ca.sqrt(w["brake_torque_act"] * scale) * x[7 + j] for j in range(4)]
-        res += [ca.sqrt(w["brake_torque_cal"] * scale) * x[11 + j] for j in range(4)]
+        kn = L.TORQUE_SCALE_NM  # weights are per (N m)^2, states in kN m
+        res += [ca.sqrt(w["brake_torque_act"] * scale) * kn * x[7 + j] for j in range(4)]
+        res += [ca.sqrt(w["brake_torque_cal"] * scale) * kn * x[11 + j] for j in range(4)]
     return res
 
 
@@ -107,7 +111,7 @@ def build_nlp(name: str, veh: Vehicle | None = None, tun: Tuning | None = None):
             res += _stage_residuals(lay, X[k], P, k, w)
         res.append(ca.sqrt(w["road_wheel_rate"]) * U[k][0])
         if lay.has_brakes:
-            res += [ca.sqrt(w["brake_torque_rate"]) * U[k][1 + j] for j in range(4)]
+            res += [ca.sqrt(w["brake_torque_rate"]) * L.TORQUE_SCALE_NM * U[k][1 + j] for j in range(4)]
         sl = U[k][lay.nc:]
         res.append(ca.sqrt(tun.soft_l2) * sl)
         lin = lin + tun.soft_l1 * ca.sum1(sl)

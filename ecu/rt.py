@@ -1,0 +1,51 @@
+"""Real-time settings of the ECU process, each applied where permitted and reported.
+
+SCHED_FIFO and CPU affinity need privileges and a Linux kernel; where they are not
+available the process runs under SCHED_OTHER and says so. GC: everything allocated
+during start-up is frozen (gc.freeze) and automatic collection is off; the runtime
+collects the young generation only in cycle slack (openpilot disables gc with no
+strategy at all, anchor-openpilot.md §5.1 item 3; we keep a bounded collection).
+"""
+
+import gc
+import os
+import sys
+
+SWITCH_INTERVAL_S = 0.0005   # GIL hand-over bound: the scheduler thread gets the GIL within 0.5 ms
+
+
+def apply(priority: int | None = 50, cpus: list[int] | None = None) -> dict:
+    notes = {}
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    notes["gil_switch_interval_s"] = SWITCH_INTERVAL_S
+    if priority:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            notes["sched"] = f"SCHED_FIFO priority {priority}"
+        except (AttributeError, PermissionError, OSError) as exc:
+            notes["sched"] = f"SCHED_OTHER (SCHED_FIFO not permitted: {getattr(exc, 'strerror', None) or exc})"
+    else:
+        notes["sched"] = "SCHED_OTHER (real-time priority not requested)"
+    if cpus:
+        try:
+            os.sched_setaffinity(0, set(cpus))
+            notes["affinity"] = sorted(os.sched_getaffinity(0))
+        except (AttributeError, OSError) as exc:
+            notes["affinity"] = f"not set ({getattr(exc, 'strerror', None) or exc})"
+    else:
+        notes["affinity"] = "all cores (no --cpu given)"
+    return notes
+
+
+def freeze_gc() -> None:
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+
+
+def rss_bytes() -> int:
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except OSError:
+        return 0

@@ -1,0 +1,124 @@
+"""The solver in its own thread, so the scheduler can send on time whatever happens.
+
+The C solve runs through ctypes, which releases the GIL, so the scheduler's wake-up is
+not held up by it. Fault injection for tests lives here, on the real path: an added
+delay after the solve (the scheduler then misses its send deadline and falls back), or
+a forced failure (the result is refused like an infeasible one).
+"""
+
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class Injection:
+    """Test hook: every `every`-th job from `start` on, at most `count` times (0 = unlimited)."""
+    delay_s: float = 0.0
+    delay_every: int = 0
+    fail_every: int = 0
+    start: int = 0
+    count: int = 0
+    delays_done: int = 0
+    failures_done: int = 0
+
+    def _due(self, job: int, every: int, done: int) -> bool:
+        return every > 0 and job >= self.start and (job - self.start) % every == 0 and (self.count == 0 or done < self.count)
+
+
+@dataclass
+class Outcome:
+    job: int
+    result: object            # ecu.controller.SolveResult or None when refused
+    plan: np.ndarray | None   # (N, 5): road-wheel angle and four brake torques for steps 1..N
+    error: str | None
+    injected_failure: bool
+    injected_delay: bool
+
+
+class SolverWorker:
+    def __init__(self, controller, injection: Injection | None = None):
+        self.controller = controller
+        self.injection = injection or Injection()
+        self._cv = threading.Condition()
+        self._job = None          # (job id, state, scenario, reset, issued_brake_nm)
+        self._outcome = None
+        self.busy = False
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, name="ecu-solver", daemon=True)
+        self._thread.start()
+
+    def post(self, job: int, state, scenario, reset: bool = False, issued_brake_nm=None) -> bool:
+        with self._cv:
+            if self.busy:
+                return False
+            self.busy = True
+            self._job = (job, state, scenario, reset, issued_brake_nm)
+            self._outcome = None
+            self._cv.notify_all()
+            return True
+
+    def wait(self, job: int, deadline_s: float, clock=time.monotonic):
+        """The outcome of `job` if it is ready by `deadline_s` (monotonic), else None."""
+        with self._cv:
+            while self._outcome is None or self._outcome.job != job:
+                remaining = deadline_s - clock()
+                if remaining <= 0:
+                    return None
+                self._cv.wait(remaining)
+            return self._outcome
+
+    def solve_now(self, job: int, state, scenario, reset: bool = False, issued_brake_nm=None) -> Outcome:
+        """Synchronous solve in the caller's thread (lockstep)."""
+        return self._solve(job, state, scenario, reset, issued_brake_nm)
+
+    def stop(self):
+        with self._cv:
+            self._stop = True
+            self._cv.notify_all()
+        self._thread.join(1.0)
+
+    def _solve(self, job, state, scenario, reset, issued_brake_nm) -> Outcome:
+        ctrl, inj = self.controller, self.injection
+        if reset:
+            ctrl.reset()
+        if issued_brake_nm is not None:
+            ctrl.note_issued(issued_brake_nm)
+        try:
+            result = ctrl.solve(state, scenario)
+            error = None
+        except ValueError as exc:          # non-finite input: refused before the C call
+            result, error = None, str(exc)
+        plan = None
+        injected_failure = inj._due(job, inj.fail_every, inj.failures_done)
+        if injected_failure:
+            inj.failures_done += 1
+        elif result is not None and result.ok:
+            n = ctrl.layout.N
+            plan = np.empty((n, 5))
+            for k in range(n, 0, -1):          # command(1) last: it becomes the Tb_cal memory
+                angle, torques = ctrl.command(k)
+                plan[k - 1, 0] = angle
+                plan[k - 1, 1:] = torques
+        injected_delay = inj._due(job, inj.delay_every, inj.delays_done) and inj.delay_s > 0
+        if injected_delay:
+            inj.delays_done += 1
+            time.sleep(inj.delay_s)
+        return Outcome(job, result, plan, error, injected_failure, injected_delay)
+
+    def _run(self):
+        while True:
+            with self._cv:
+                while self._job is None and not self._stop:
+                    self._cv.wait()
+                if self._stop:
+                    return
+                job = self._job
+                self._job = None
+            outcome = self._solve(*job)
+            with self._cv:
+                self._outcome = outcome
+                self.busy = False
+                self._cv.notify_all()
