@@ -84,8 +84,8 @@ class SolverWorker:
         ctrl, inj = self.controller, self.injection
         if reset:
             ctrl.reset()
-        if issued_brake_nm is not None:
-            ctrl.note_issued(issued_brake_nm)
+        if issued_brake_nm is not None and hasattr(ctrl, "note_issued"):
+            ctrl.note_issued(issued_brake_nm)   # the Tb_cal memory is what actually went out (fallback steps too)
         try:
             result = ctrl.solve(state, scenario)
             error = None

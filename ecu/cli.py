@@ -1,0 +1,70 @@
+"""`ecu`: the controller process and its solver build."""
+
+import argparse
+import json
+import sys
+
+DESCRIPTION = """Integrated NMPC ECU (steering + four-wheel differential braking), 35 ms cycle.
+
+  run    the ECU process on a bus: receive checks, scheduler, solver, fallback, counters
+  build  generate the C solvers with CasADi and compile them (cached by input hash)
+  bench  closed loop in one process against the plant model: solve times and KPIs
+
+Controllers: planar (integrated NMPC, 15 states), nl-bicycle (Dugoff bicycle), lin-bicycle.
+"""
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(prog="ecu", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    p = sub.add_parser("run", help="run the ECU on a bus")
+    p.add_argument("--bus", default="auto", help="socketcan:vcan0 | loopback[:PORT] | auto | interface=...,channel=...")
+    p.add_argument("--controller", default="planar", help="planar | nl-bicycle | lin-bicycle")
+    p.add_argument("--lockstep", action="store_true", help="cycle on the plant's samples instead of the wall clock")
+    p.add_argument("--summary", default=None, metavar="FILE", help="also write the stop summary JSON here")
+    p.add_argument("--cycles", type=int, default=None, help="stop after this many cycles (default: until SIGINT/SIGTERM)")
+    p.add_argument("--send-deadline-ms", type=float, default=10.0, help="new solution due this long after the tick")
+    p.add_argument("--rt-priority", type=int, default=50, help="SCHED_FIFO priority where permitted (0: do not ask)")
+    p.add_argument("--cpu", type=int, action="append", default=None, help="pin to this CPU (repeatable)")
+    g = p.add_argument_group("fault injection (test hooks on the real path)")
+    g.add_argument("--inject-delay-ms", type=float, default=0.0, help="add this delay after the solve")
+    g.add_argument("--inject-delay-every", type=int, default=0, help="... every N-th solve")
+    g.add_argument("--inject-failure-every", type=int, default=0, help="force a solver failure every N-th solve")
+    g.add_argument("--inject-start", type=int, default=0, help="first cycle eligible for injection")
+    g.add_argument("--inject-count", type=int, default=0, help="inject at most this many times (0: unlimited)")
+
+    p = sub.add_parser("build", help="generate and compile the solvers")
+    p.add_argument("controllers", nargs="*", default=["planar", "nl-bicycle", "lin-bicycle"])
+    p.add_argument("--force", action="store_true", help="rebuild even if the cache is up to date")
+
+    p = sub.add_parser("bench", help="closed-loop solve times and KPIs (one process, no bus)")
+    p.add_argument("--controller", default="planar")
+    p.add_argument("--scenario", default="nominal")
+    p.add_argument("--json", action="store_true")
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command == "run":
+        from ecu import runtime
+        return runtime.main(args)
+    if args.command == "build":
+        from ecu import codegen
+        for name in args.controllers:
+            path = codegen.build(name, progress=True, force=args.force)
+            print(f"{name}: {path}")
+        return 0
+    if args.command == "bench":
+        # the closed loop needs the plant model, which the ECU package may not import: it lives in tools/
+        from tools.closed_loop import run
+        result = run(args.controller, scenario=args.scenario)
+        print(json.dumps(result) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
+        return 0
+    parser.print_help()
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,356 @@
+"""`ecu run`: the NMPC as an ECU runs it, on the bus, in a strict 35 ms cycle.
+
+Per cycle k (tick = t0 + k * 35 ms on CLOCK_MONOTONIC):
+  1. take the latest consistent, valid vehicle-state snapshot and the scenario;
+  2. stale or invalid inputs -> FAULT: safe commands (brakes released with a ramp,
+     steering held); INIT until the first valid inputs;
+  3. otherwise post the solve to the worker and wait for it until the send deadline;
+     a feasible, finite result is sent (ACTIVE); a late one is a deadline miss and an
+     infeasible one a solver failure: either way the next step of the last feasible
+     plan goes out on time (FALLBACK);
+  4. command frames, then ECU_STATUS / ECU_COUNTERS / ECU_TIMING / ECU_REF.
+Lockstep: the tick is a new plant sample instead of the wall clock; the solve runs
+synchronously (deterministic), deadlines are not judged.
+"""
+
+import gc
+import json
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dbc import messages
+from dbc.codec import Packer
+from dbc.limits import ECU_CYCLE_S, GATE_BRAKE_RELEASE_NMPS
+from dbc.reference import lane_change_reference
+from ecu import rt
+from ecu.inputs import InputMonitor
+from ecu.scheduler import CycleClock
+from ecu.worker import Injection, SolverWorker
+
+SEND_DEADLINE_S = 0.010          # a new solution must be ready 10 ms after the tick, else fallback
+STATE_STALE_S = 0.030            # 3 periods of the 10 ms state frames: FAULT by the 2nd cycle after they stop
+LATE_START_S = 0.001             # a wake-up later than this after the tick is an overrun
+FAULT_BRAKE_RELEASE_NMPS = GATE_BRAKE_RELEASE_NMPS
+GC_SLACK_S = 0.020               # young-generation collection only with this much slack left in the cycle
+GC_EVERY_CYCLES = 20
+HISTORY = 1 << 17                # per-cycle records kept (ring): 76 min at 35 ms, fixed memory
+LOCKSTEP_IDLE_EXIT_S = 10.0      # lockstep: stop when the plant has been silent this long
+MODE = {name: i for i, name in enumerate(messages.ECU_MODES)}
+STATUS = {name: i for i, name in enumerate(messages.SOLVER_STATUS)}
+
+
+def _dbc_solver_status(result) -> int:
+    """Controller status -> the DBC's solver_status value table."""
+    if result.ok:
+        return STATUS["OK"]
+    return {1: STATUS["MAX_ITER"], 3: STATUS["NON_FINITE"], 11: STATUS["NON_FINITE"]}.get(result.status, STATUS["QP_FAIL"])
+
+
+@dataclass
+class Counters:
+    cycles: int = 0
+    deadline_misses: int = 0
+    overruns: int = 0
+    skipped_slots: int = 0
+    solver_failures: int = 0
+    fallback_cycles: int = 0
+    fault_cycles: int = 0
+    stale_input_cycles: int = 0
+    init_cycles: int = 0
+    consecutive_misses: int = 0
+    consecutive_misses_max: int = 0
+    max_lateness_s: float = 0.0
+    mode_changes: list = field(default_factory=list)
+
+
+class History:
+    """Fixed-size per-cycle records (no growth over a long run)."""
+    FIELDS = ("tick_s", "lateness_s", "latency_s", "input_age_s", "solve_s", "mode", "sent_s")
+
+    def __init__(self, size: int = HISTORY):
+        self.size = size
+        self.n = 0
+        self.data = {name: np.full(size, np.nan) for name in self.FIELDS}
+
+    def add(self, **values):
+        i = self.n % self.size
+        for name, value in values.items():
+            self.data[name][i] = value
+        self.n += 1
+
+    def valid(self, name: str) -> np.ndarray:
+        column = self.data[name][: min(self.n, self.size)]
+        return column[np.isfinite(column)]
+
+
+def _pct(values, q):
+    return round(float(np.percentile(values, q)) * 1e3, 4) if len(values) else None
+
+
+class EcuRuntime:
+    def __init__(self, bus, controller, lockstep=False, injection=None, send_deadline_s=SEND_DEADLINE_S,
+                 stale_s=STATE_STALE_S, max_cycles=None):
+        self.bus = bus
+        self.controller = controller
+        self.lockstep = lockstep
+        self.send_deadline_s = send_deadline_s
+        self.stale_s = stale_s
+        self.max_cycles = max_cycles
+        self.inputs = InputMonitor(bus)
+        self.worker = SolverWorker(controller, injection or Injection())
+        self.packer = Packer()
+        self.counters = Counters()
+        self.history = History()
+        self.mode = MODE["INIT"]
+        self.stop_requested = False
+        self.plan = None                 # (N, 5) commands of the last feasible plan
+        self.plan_k = None               # cycle at which that plan's solve started
+        self.sent_angle = 0.0
+        self.sent_brake = np.zeros(4)
+        self.had_valid_inputs = False
+        self.need_reset = True
+        self.rt_notes = {}
+        self.rss = []
+        self.send_errors = 0
+        self.last_outcome = None
+        self.errors = []
+
+    # --- helpers ------------------------------------------------------------------------------
+    def _set_mode(self, mode: int, k: int):
+        if mode != self.mode:
+            self.counters.mode_changes.append((k, messages.ECU_MODES[mode]))
+            self.mode = mode
+
+    def _send(self, frames):
+        for frame in frames:
+            try:
+                self.bus.send(frame)
+            except Exception:
+                self.send_errors += 1
+
+    def _fallback_command(self, k: int):
+        if self.plan is None:
+            return self._safe_command()
+        j = min(k - self.plan_k, len(self.plan) - 1)       # plan row 0 is step 1
+        row = self.plan[max(j, 0)]
+        return float(row[0]), row[1:].copy()
+
+    def _safe_command(self):
+        release = FAULT_BRAKE_RELEASE_NMPS * ECU_CYCLE_S
+        return self.sent_angle, np.maximum(self.sent_brake - release, 0.0)
+
+    def _telemetry(self, k, solver_status, outcome, latency_s, input_age_s, lateness_s, scenario, state):
+        c = self.counters
+        result = outcome.result if outcome is not None else None
+        solve_s = result.solve_time_s if result is not None else 0.0
+        frames = [
+            self.packer.pack("ECU_STATUS", {
+                "ecu_mode": self.mode, "solver_status": solver_status,
+                "sqp_iterations": result.iterations if result is not None else 0,
+                "qp_iterations": result.qp_iterations if result is not None else 0,
+                "solve_time": solve_s, "ecu_cycle": k % 65536, "consecutive_misses": c.consecutive_misses}, saturate=True),
+            self.packer.pack("ECU_COUNTERS", {
+                "deadline_miss_count": c.deadline_misses, "overrun_count": c.overruns + c.skipped_slots,
+                "fallback_cycle_count": c.fallback_cycles, "stale_input_count": c.stale_input_cycles,
+                "rejected_frame_count": self.inputs.rejected_frames}, saturate=True),
+            self.packer.pack("ECU_TIMING", {
+                "solver_failure_count": c.solver_failures, "max_lateness": c.max_lateness_s,
+                "cycle_latency": latency_s, "input_age": input_age_s if np.isfinite(input_age_s) else 0.1023,
+                "wakeup_lateness": max(lateness_s, 0.0)}, saturate=True),
+        ]
+        if scenario is not None and state is not None:
+            y, psi, r = lane_change_reference(state.x_m, state.vx_mps, scenario.ref_amplitude_m,
+                                              scenario.ref_slope_per_m, scenario.ref_inflection_x_m)
+            frames.append(self.packer.pack("ECU_REF", {"y_ref": float(y), "psi_ref": float(psi), "r_ref": float(r)},
+                                           saturate=True))
+        self._send(frames)
+
+    # --- one cycle ------------------------------------------------------------------------------
+    def cycle(self, k: int, tick_s: float, lateness_s: float):
+        c = self.counters
+        c.cycles += 1
+        c.max_lateness_s = max(c.max_lateness_s, lateness_s)
+        if lateness_s > LATE_START_S and not self.lockstep:
+            c.overruns += 1
+        if self.lockstep:
+            state, state_rx, scenario = self.inputs.latest()
+            input_age = 0.0
+            fresh = state is not None and scenario is not None
+        else:
+            state, state_rx, scenario = self.inputs.latest()
+            input_age = tick_s - state_rx if state_rx is not None else float("inf")
+            fresh = state is not None and scenario is not None and input_age <= self.stale_s
+        outcome = None
+        solver_status = STATUS["NOT_RUN"]
+        command = None
+        if not fresh:
+            if self.had_valid_inputs:
+                c.stale_input_cycles += 1
+                c.fault_cycles += 1
+                self._set_mode(MODE["FAULT"], k)
+                self.need_reset = True
+                command = self._safe_command()
+            else:
+                c.init_cycles += 1
+        else:
+            self.had_valid_inputs = True
+            issued = self.sent_brake.copy()
+            reset, self.need_reset = self.need_reset, False
+            if self.lockstep:
+                outcome = self.worker.solve_now(k, state, scenario, reset, issued)
+            elif self.worker.post(k, state, scenario, reset, issued):
+                outcome = self.worker.wait(k, tick_s + self.send_deadline_s)
+            if outcome is None:
+                c.deadline_misses += 1
+                c.consecutive_misses += 1
+                solver_status = STATUS["TIMEOUT"]
+            else:
+                c.consecutive_misses = 0
+                if outcome.injected_failure:
+                    solver_status = STATUS["INJECTED_FAIL"]
+                elif outcome.result is None:
+                    solver_status = STATUS["NON_FINITE"]
+                    if len(self.errors) < 20:
+                        self.errors.append(outcome.error)
+                else:
+                    solver_status = _dbc_solver_status(outcome.result)
+                if outcome.plan is not None:
+                    self.plan, self.plan_k = outcome.plan, k
+                    command = (float(outcome.plan[0, 0]), outcome.plan[0, 1:].copy())
+                    self._set_mode(MODE["ACTIVE"], k)
+                else:
+                    c.solver_failures += 1
+            c.consecutive_misses_max = max(c.consecutive_misses_max, c.consecutive_misses)
+            if command is None:
+                c.fallback_cycles += 1
+                self._set_mode(MODE["FALLBACK"], k)
+                command = self._fallback_command(k)
+        sent_s = float("nan")
+        latency = 0.0
+        if command is not None:
+            angle, brake = command
+            self._send(messages.command_frames(self.packer, messages.Command(k, angle, tuple(float(b) for b in brake))))
+            sent_s = time.monotonic()
+            latency = sent_s - tick_s if not self.lockstep else 0.0
+            self.sent_angle, self.sent_brake = angle, np.asarray(brake, float)
+        self.last_outcome = outcome
+        self._telemetry(k, solver_status, outcome, latency, input_age, lateness_s, scenario, state)
+        self.history.add(tick_s=tick_s, lateness_s=lateness_s, latency_s=latency if command is not None else np.nan,
+                         input_age_s=input_age if fresh else np.nan,
+                         solve_s=outcome.result.solve_time_s if outcome is not None and outcome.result is not None else np.nan,
+                         mode=self.mode, sent_s=sent_s)
+
+    # --- loops --------------------------------------------------------------------------------
+    def _gc_in_slack(self, k: int, next_tick_s: float):
+        if k % GC_EVERY_CYCLES == 0 and next_tick_s - time.monotonic() > GC_SLACK_S:
+            gc.collect(0)
+        if k % 1000 == 0:
+            self.rss.append(rt.rss_bytes())
+
+    def run_realtime(self):
+        clock = CycleClock(ECU_CYCLE_S)
+        clock.start()
+        while not self.stop_requested and (self.max_cycles is None or self.counters.cycles < self.max_cycles):
+            tick = clock.wait_next()
+            self.counters.skipped_slots += tick.skipped
+            self.cycle(tick.k, tick.tick_s, tick.lateness_s)
+            self._gc_in_slack(tick.k, clock.t0 + clock.k * ECU_CYCLE_S)
+
+    def run_lockstep(self):
+        last_step = None
+        k = 0
+        idle_since = time.monotonic()
+        while not self.stop_requested and (self.max_cycles is None or self.counters.cycles < self.max_cycles):
+            state, _, _ = self.inputs.wait_new_state(last_step, 0.5)
+            if state is None:
+                if self.had_valid_inputs and time.monotonic() - idle_since > LOCKSTEP_IDLE_EXIT_S:
+                    break
+                continue
+            idle_since = time.monotonic()
+            last_step = state.plant_step
+            self.cycle(k, state.sim_time_s, 0.0)
+            k += 1
+            self._gc_in_slack(k, float("inf"))
+
+    def run(self, rt_priority=50, cpus=None) -> dict:
+        self.inputs.start()
+        self.rt_notes = rt.apply(rt_priority if not self.lockstep else None, cpus)
+        rt.freeze_gc()
+        self.rss.append(rt.rss_bytes())
+        t_wall, t_cpu = time.monotonic(), time.process_time()
+        try:
+            (self.run_lockstep if self.lockstep else self.run_realtime)()
+        finally:
+            self.worker.stop()
+            self.inputs.stop()
+            gc.enable()
+        self.rss.append(rt.rss_bytes())
+        return self.summary(time.monotonic() - t_wall, time.process_time() - t_cpu)
+
+    def summary(self, wall_s: float, cpu_s: float) -> dict:
+        c, h = self.counters, self.history
+        sent = h.valid("sent_s")
+        periods = np.diff(sent) if len(sent) > 1 else np.array([])
+        solve = h.valid("solve_s")
+        return {
+            "controller": self.controller.name, "mode": "lockstep" if self.lockstep else "realtime",
+            "cycles": c.cycles, "deadline_misses": c.deadline_misses, "overruns": c.overruns,
+            "skipped_slots": c.skipped_slots, "max_lateness_ms": round(c.max_lateness_s * 1e3, 4),
+            "consecutive_misses_max": c.consecutive_misses_max, "solver_failures": c.solver_failures,
+            "fallback_cycles": c.fallback_cycles, "fault_cycles": c.fault_cycles, "init_cycles": c.init_cycles,
+            "stale_input_cycles": c.stale_input_cycles, "rejected_frames": self.inputs.rejected_frames,
+            "rx": self.inputs.receiver.stats(), "snapshots": self.inputs.snapshots,
+            "injected_delays": self.worker.injection.delays_done, "injected_failures": self.worker.injection.failures_done,
+            "period_ms_mean": round(float(np.mean(periods)) * 1e3, 4) if len(periods) else None,
+            "period_ms_p99_dev": _pct(np.abs(periods - ECU_CYCLE_S), 99) if len(periods) else None,
+            "period_ms_max": round(float(np.max(periods)) * 1e3, 4) if len(periods) else None,
+            "lateness_ms_p50": _pct(h.valid("lateness_s"), 50), "lateness_ms_p99": _pct(h.valid("lateness_s"), 99),
+            "latency_ms_p50": _pct(h.valid("latency_s"), 50), "latency_ms_p99": _pct(h.valid("latency_s"), 99),
+            "input_age_ms_p99": _pct(h.valid("input_age_s"), 99),
+            "solve_ms_p50": _pct(solve, 50), "solve_ms_p99": _pct(solve, 99),
+            "solve_ms_max": round(float(np.max(solve)) * 1e3, 4) if len(solve) else None,
+            "mode_changes": c.mode_changes[:200], "final_mode": messages.ECU_MODES[self.mode],
+            "rss_mb": [round(r / 2 ** 20, 2) for r in self.rss], "send_errors": self.send_errors,
+            "input_errors": self.errors, "rt": self.rt_notes,
+            "wall_time_s": round(wall_s, 3), "cpu_time_s": round(cpu_s, 3),
+        }
+
+
+def main(args) -> int:
+    from dbc.bus import BusSpecError, open_bus
+    from ecu.controller import CONTROLLERS, Controller
+    if args.controller not in CONTROLLERS:
+        print(f"ecu run: unknown controller {args.controller!r}; choose one of {', '.join(CONTROLLERS)}", file=sys.stderr)
+        return 2
+    controller = Controller.load(args.controller, build_if_missing=True, progress=True)
+    try:
+        bus = open_bus(args.bus)
+    except BusSpecError as exc:
+        print(f"ecu run: {exc}", file=sys.stderr)
+        return 2
+    injection = Injection(delay_s=args.inject_delay_ms / 1e3, delay_every=args.inject_delay_every,
+                          fail_every=args.inject_failure_every, start=args.inject_start, count=args.inject_count)
+    runtime = EcuRuntime(bus, controller, lockstep=args.lockstep, injection=injection,
+                         send_deadline_s=args.send_deadline_ms / 1e3, max_cycles=args.cycles)
+
+    def _stop(signum, frame):
+        runtime.stop_requested = True
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    print(f"ecu: {args.controller} on {args.bus} ({'lockstep' if args.lockstep else 'real time, 35 ms'})",
+          file=sys.stderr, flush=True)
+    try:
+        summary = runtime.run(rt_priority=args.rt_priority, cpus=args.cpu)
+    finally:
+        bus.shutdown()
+    text = json.dumps(summary)
+    if args.summary:
+        with open(args.summary, "w") as f:
+            f.write(text + "\n")
+    print(text, flush=True)
+    return 0

@@ -1,0 +1,247 @@
+"""`plant run`: the vehicle simulator as its own process on the bus.
+
+Real time: fixed-step integration against the monotonic clock in 2 ms ticks, state
+frames every 10 ms (their DBC cycle), the scenario every 100 ms, overruns counted.
+Lockstep: one ECU cycle (35 ms of simulation) per valid command, state published once
+per cycle; deterministic and as fast as the CPU allows. Same frames on the same bus.
+Commands pass the SafetyGate before they reach the actuators.
+"""
+
+import json
+import os
+import signal
+import sys
+import threading
+import time
+from collections import deque
+
+from dbc import messages
+from dbc.bus import open_bus
+from dbc.codec import Packer, Receiver
+from dbc.limits import ECU_CYCLE_S
+from plant.gate import SafetyGate
+
+TICK_S = 0.002                       # real-time loop period: two 1 kHz steps per wake-up
+STATE_PERIOD_S = 0.010               # VEH_* GenMsgCycleTime
+SCENARIO_PERIOD_S = 0.100            # SCN_* GenMsgCycleTime
+LOCKSTEP_COMMAND_TIMEOUT_S = 10.0    # wall time without a command before a lockstep run gives up
+REPUBLISH_WAIT_S = 0.2               # while waiting for the ECU, re-announce the current sample
+
+
+class PlantProcess:
+    def __init__(self, bus, scenario, params, lockstep=False, truth_path=None, wait_for_ecu_s=30.0,
+                 silence_at_s=None, silence_for_s=0.0, noise=False, seed=None):
+        from plant.vehicle import VehicleSim
+        self.bus = bus
+        self.scenario = scenario
+        self.info = scenario.bus_info(params)
+        self.sim = VehicleSim(params, scenario, seed=seed, noise=noise)
+        self.lockstep = lockstep
+        self.wait_for_ecu_s = wait_for_ecu_s
+        self.silence = (silence_at_s, silence_at_s + silence_for_s) if silence_at_s is not None else None
+        self.packer = Packer()
+        self.receiver = Receiver(accept=messages.COMMAND_MESSAGES + messages.ECU_TELEMETRY_MESSAGES)
+        self.commands = messages.command_assembler()
+        self.gate = SafetyGate()
+        self.truth = None
+        if truth_path:
+            from plant.truth import TruthRecorder
+            self.truth = TruthRecorder(truth_path)
+        self._inbox = deque()
+        self._inbox_ready = threading.Condition()
+        self._ecu_seen = threading.Event()
+        self.stop_requested = False
+        self.frames_sent = 0
+        self.samples = 0              # state samples published (their alive counter is samples % 16)
+        self.announcements = 0        # scenario announcements published
+        self.overruns = 0
+        self.max_lateness_s = 0.0
+        self.send_errors = 0
+
+    # --- bus side ---------------------------------------------------------------------------
+    def _rx_loop(self):
+        while not self.stop_requested:
+            try:
+                frame = self.bus.recv(0.1)
+            except Exception:
+                if self.stop_requested:
+                    return
+                raise
+            if frame is None:
+                continue
+            now = time.monotonic()
+            accepted = self.receiver.feed(frame, now=now)
+            if accepted is None:
+                continue
+            name, values, counter = accepted
+            if name == "ECU_STATUS":
+                self._ecu_seen.set()
+            command = self.commands.feed(name, values, counter)
+            if command is not None:
+                with self._inbox_ready:
+                    self._inbox.append((command, now))
+                    self._inbox_ready.notify()
+
+    def _send(self, frames):
+        for frame in frames:
+            try:
+                self.bus.send(frame)
+                self.frames_sent += 1
+            except Exception:
+                self.send_errors += 1
+
+    def _silent(self) -> bool:
+        return self.silence is not None and self.silence[0] <= self.sim.time_s < self.silence[1]
+
+    def publish_state(self):
+        if self._silent():
+            return
+        state = self.sim.measurement(self.sim.step_count)
+        self._send(messages.state_frames(self.packer, state, self.sim.dt_s, self.samples % 16))
+        self.samples += 1
+
+    def publish_scenario(self):
+        if self._silent():
+            return
+        self._send(messages.scenario_frames(self.packer, self.info, self.announcements % 16))
+        self.announcements += 1
+
+    # --- simulation side ------------------------------------------------------------------------
+    def _apply_gate(self):
+        self.sim.set_command(self.gate.angle_rad, self.gate.brake_nm)
+
+    def _step(self):
+        self.sim.step()
+        if self.truth is not None:
+            self.truth.append(self.sim)
+
+    def run_realtime(self):
+        # hold the car at its initial state (published, not integrated) until the ECU is up
+        deadline = time.monotonic() + self.wait_for_ecu_s
+        waited = 0
+        while not self._ecu_seen.is_set() and time.monotonic() < deadline and not self.stop_requested:
+            self.publish_state()
+            if waited % round(SCENARIO_PERIOD_S / STATE_PERIOD_S) == 0:
+                self.publish_scenario()
+            waited += 1
+            self._ecu_seen.wait(STATE_PERIOD_S)
+        sim_steps_per_tick = TICK_S / self.sim.dt_s
+        t0 = time.monotonic()
+        k = 0
+        next_state_t = 0.0
+        next_scenario_t = 0.0
+        duration = self.scenario.duration_s
+        while not self.stop_requested and self.sim.time_s < duration - 1e-9:
+            tick = t0 + k * TICK_S
+            delay = tick - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            now = time.monotonic()
+            lateness = now - tick
+            self.max_lateness_s = max(self.max_lateness_s, lateness)
+            if lateness > TICK_S:
+                self.overruns += 1
+            while self._inbox:
+                command, received_at = self._inbox.popleft()
+                self.gate.offer(command, now, received_at)
+            self.gate.tick(now, TICK_S)
+            self._apply_gate()
+            # integrate up to the wall clock: the world does not wait for a late plant
+            due = int(round((now - t0) / self.sim.dt_s)) - self.sim.step_count
+            for _ in range(max(0, min(due, int(50 * sim_steps_per_tick)))):
+                self._step()
+                if self.sim.time_s >= next_state_t - 1e-9:
+                    self.publish_state()
+                    next_state_t += STATE_PERIOD_S
+                if self.sim.time_s >= next_scenario_t - 1e-9:
+                    self.publish_scenario()
+                    next_scenario_t += SCENARIO_PERIOD_S
+            k = max(k + 1, int((time.monotonic() - t0) / TICK_S))   # late: skip ticks, never burst
+
+    def run_lockstep(self):
+        steps_per_cycle = int(round(ECU_CYCLE_S / self.sim.dt_s))
+        duration = self.scenario.duration_s
+        self.publish_scenario()
+        self.publish_state()
+        cycles = 0
+        last_progress = time.monotonic()
+        while not self.stop_requested and self.sim.time_s < duration - 1e-9:
+            with self._inbox_ready:
+                if not self._inbox:
+                    self._inbox_ready.wait(REPUBLISH_WAIT_S)
+                item = self._inbox.popleft() if self._inbox else None
+            if item is None:
+                if time.monotonic() - last_progress > LOCKSTEP_COMMAND_TIMEOUT_S:
+                    raise TimeoutError(f"lockstep: no valid ECU command for {LOCKSTEP_COMMAND_TIMEOUT_S:.0f} s; "
+                                       f"is `ecu run --lockstep` on the same bus?")
+                if cycles == 0:   # the ECU may not have been listening yet: announce again (same plant_step)
+                    self.publish_scenario()
+                    self.publish_state()
+                continue
+            last_progress = time.monotonic()
+            command, _ = item
+            self.gate.offer(command, self.sim.time_s, self.sim.time_s)
+            self._apply_gate()
+            for _ in range(steps_per_cycle):
+                self._step()
+            self.gate.tick(self.sim.time_s, ECU_CYCLE_S)
+            cycles += 1
+            if cycles % round(SCENARIO_PERIOD_S / ECU_CYCLE_S) == 0:
+                self.publish_scenario()
+            self.publish_state()
+
+    def run(self) -> dict:
+        rx = threading.Thread(target=self._rx_loop, name="plant-rx", daemon=True)
+        rx.start()
+        wall0, cpu0 = time.monotonic(), time.process_time()
+        error = None
+        try:
+            (self.run_lockstep if self.lockstep else self.run_realtime)()
+        except TimeoutError as exc:
+            error = str(exc)
+        finally:
+            self.stop_requested = True
+            rx.join(1.0)
+            if self.truth is not None:
+                self.truth.close()
+        wall = time.monotonic() - wall0
+        return {"mode": "lockstep" if self.lockstep else "realtime", "scenario": self.scenario.name,
+                "sim_time_s": round(self.sim.time_s, 6), "steps": self.sim.step_count, "dt_s": self.sim.dt_s,
+                "wall_time_s": round(wall, 3), "cpu_time_s": round(time.process_time() - cpu0, 3),
+                "realtime_factor": round(self.sim.time_s / wall, 2) if wall > 0 else None,
+                "overruns": self.overruns, "max_lateness_ms": round(self.max_lateness_s * 1e3, 3),
+                "samples_published": self.samples, "frames_sent": self.frames_sent, "send_errors": self.send_errors,
+                "gate": self.gate.stats(), "rx": self.receiver.stats(), "error": error}
+
+
+def main(args) -> int:
+    from dbc.bus import BusSpecError
+    from plant.params import load_vehicle_params
+    from plant.scenario import ScenarioError, load_scenario
+    try:
+        scenario = load_scenario(args.scenario)
+        params = load_vehicle_params(args.params) if args.params else load_vehicle_params()
+        bus = open_bus(args.bus)
+    except (ScenarioError, BusSpecError, FileNotFoundError) as exc:
+        print(f"plant run: {exc}", file=sys.stderr)
+        return 2
+    process = PlantProcess(bus, scenario, params, lockstep=args.lockstep, truth_path=args.truth,
+                           wait_for_ecu_s=args.wait_for_ecu, silence_at_s=args.silence_at, silence_for_s=args.silence_for,
+                           noise=args.noise, seed=args.seed)
+
+    def _stop(signum, frame):
+        process.stop_requested = True
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    print(f"plant: {scenario.name} on {args.bus} ({'lockstep' if args.lockstep else 'real time'})", file=sys.stderr, flush=True)
+    try:
+        summary = process.run()
+    finally:
+        bus.shutdown()
+    text = json.dumps(summary)
+    if args.summary:
+        with open(args.summary, "w") as f:
+            f.write(text + "\n")
+    print(text, flush=True)
+    return 1 if summary["error"] else 0

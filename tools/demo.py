@@ -1,0 +1,65 @@
+"""`hil demo`: the main job. Build what is missing, bring up the bus, run plant, ECU and
+recorder as separate processes in real time, stop them cleanly, keep the trace, analyse it."""
+
+import json
+import sys
+from pathlib import Path
+
+from dbc.bus import BusSpecError
+
+REPORT_KEYS = ("cycles", "deadline_misses", "fallback_cycles", "period_ms_mean", "period_ms_p99_dev", "period_ms_max_gap",
+               "latency_ms_p99", "input_age_ms_p99", "solve_ms_p50", "solve_ms_p99", "solve_ms_max",
+               "dtc_m", "collision", "overshoot_pct", "y_rms_m", "settling_s", "rise_s")
+
+
+def demo(bus="auto", scenario="nominal", controller="planar", out_dir="out/demo", lockstep=False) -> dict:
+    from ecu import codegen
+    from tools.analyze import analyze
+    from tools.session import run_session
+    out = Path(out_dir)
+    print(f"hil demo: building the {controller} solver if missing ...", file=sys.stderr, flush=True)
+    codegen.build(controller, progress=True)
+    print(f"hil demo: running {scenario} with {controller} (plant, ECU, recorder as processes) ...", file=sys.stderr, flush=True)
+    run = run_session(bus, scenario, controller, out, lockstep=lockstep)
+    if run["plant"] is None or run["ecu"] is None:
+        raise RuntimeError(f"the run did not complete; see the logs in {out}/ (plant.txt, ecu.txt)")
+    analysis = analyze(run["trace"], truth_path=run["truth"], plots_dir=str(out / "plots"))
+    ecu = run["ecu"]
+    report = {
+        "bus": run["bus"], "scenario": scenario, "controller": controller,
+        "cycles": ecu["cycles"], "deadline_misses": ecu["deadline_misses"], "fallback_cycles": ecu["fallback_cycles"],
+        "overruns": ecu["overruns"], "solver_failures": ecu["solver_failures"],
+        "period_ms_mean": analysis.get("period_ms_mean"), "period_ms_p99_dev": analysis.get("period_ms_p99_dev"),
+        "period_ms_max_gap": analysis.get("period_ms_max_gap"),
+        "latency_ms_p99": ecu["latency_ms_p99"], "input_age_ms_p99": ecu["input_age_ms_p99"],
+        "lateness_ms_p99": ecu["lateness_ms_p99"],
+        "solve_ms_p50": ecu["solve_ms_p50"], "solve_ms_p99": ecu["solve_ms_p99"], "solve_ms_max": ecu["solve_ms_max"],
+        "dtc_m": analysis.get("dtc_m"), "collision": analysis.get("collision"),
+        "overshoot_pct": analysis.get("overshoot_pct"), "y_rms_m": analysis.get("y_rms_m"),
+        "settling_s": analysis.get("settling_s"), "rise_s": analysis.get("rise_s"),
+        "bad_frames": analysis.get("bad_frames"), "plant_overruns": run["plant"]["overruns"],
+        "gate_rejected": run["plant"]["gate"]["rejected_total"], "rt": ecu["rt"],
+        "trace": run["trace"], "truth": run["truth"], "plots": str(out / "plots"),
+    }
+    return report
+
+
+def main(args) -> int:
+    try:
+        report = demo(args.bus, args.scenario, args.controller, args.output)
+    except (BusSpecError, RuntimeError, ValueError) as exc:
+        print(f"hil demo: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    collision = "COLLISION" if report["collision"] else "no collision"
+    print(f"""
+{report['scenario']} with {report['controller']} on {report['bus']}: {collision}, DTC {report['dtc_m']:.3f} m, overshoot {report['overshoot_pct']:.2f} %
+  cycles {report['cycles']}, deadline misses {report['deadline_misses']}, fallback cycles {report['fallback_cycles']}, overruns {report['overruns']}
+  command period {report['period_ms_mean']:.3f} ms mean, p99 deviation {report['period_ms_p99_dev']:.3f} ms, max gap {report['period_ms_max_gap']:.2f} ms
+  latency tick->command p99 {report['latency_ms_p99']:.3f} ms, input age p99 {report['input_age_ms_p99']:.2f} ms
+  solve time p50 {report['solve_ms_p50']:.3f} ms, p99 {report['solve_ms_p99']:.3f} ms, max {report['solve_ms_max']:.3f} ms
+  scheduling: {report['rt']['sched']}
+  trace {report['trace']} (candump -L), truth {report['truth']}, plots {report['plots']}/""")
+    return 0
