@@ -244,8 +244,9 @@ def utilisation_summary(u) -> dict:
     u = u[~np.isnan(u)]
     if u.size == 0:
         return {"max": None, "p99": None, "samples_over": 0, "samples": 0}
-    return {"max": float(np.max(u)), "p99": float(np.percentile(u, 99)), "samples_over": int(np.sum(u > 1.0)),
-            "samples": int(u.size)}
+    finite = u[np.isfinite(u)]
+    return {"max": float(np.max(u)), "p99": float(np.percentile(finite, 99)) if finite.size else None,
+            "samples_over": int(np.sum(u > 1.0)), "samples": int(u.size)}
 
 
 def sideslip(vx, vy) -> np.ndarray:
