@@ -1,0 +1,188 @@
+"""Real SocketCAN vcan0: natively where the kernel has it, else in one virtme-ng VM boot.
+
+Everything that needs vcan0 runs as a list of shell steps (``GUEST_STEPS``) in ONE
+run (one VM boot per test session: a boot costs ~20-40 s, and each Python start
+in the emulated guest several seconds more). Each step writes its own result
+files into a shared results directory; the tests below only read them on the
+host.
+
+To add a step (e.g. ``hil bus-check``, an ECU+plant run): append a
+``GuestStep(name, shell)`` to ``GUEST_STEPS`` and add a test that reads
+``vcan_run.step(name)`` (``.rc``, ``.out``, ``.err``, ``.seconds``) and/or files
+the step wrote under ``$OUT`` (``vcan_run.out_dir``). In a step: ``$OUT``
+results dir, ``$PY`` python, ``$CHANNEL`` (vcan0), ``$REPO`` repo root; in the
+VM ``hil`` etc. are on PATH and ``HIL_IN_VM=1`` (scale timing there: TCG
+emulation is several times slower than native).
+
+Mode: vcan0 usable natively -> native; else the VM if its tooling is there
+(``tools/install_system_deps.sh``, ``pip install -e '.[test]'``); else skip,
+or FAIL when CI=true (CI installs the tooling, so missing tooling is a bug).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+import pytest
+
+from tools.vcan import vcan_status, vcan_up
+from tools.vm import GuestStep, StepResult, run_steps, vm_available
+
+pytestmark = pytest.mark.vcan
+
+CHANNEL = "vcan0"
+N_FRAMES = 50
+RUN_TIMEOUT_S = 900  # whole run incl. boot; TCG on a busy 2-core host has taken >200 s
+
+# Sent from one process, received in another (both on socketcan vcan0).
+PEER_PY = r'''
+import json, sys, time, os
+mode, channel, frames_path, out_dir = sys.argv[1:5]
+ready = os.path.join(out_dir, "receiver.ready")
+frames = json.load(open(frames_path))
+import can  # slow in the guest: both peers import in parallel
+if mode == "recv":
+    bus = can.Bus(interface="socketcan", channel=channel)
+    open(ready, "w").write("ready\n")
+    got, deadline = [], time.monotonic() + 60
+    while len(got) < len(frames) and time.monotonic() < deadline:
+        m = bus.recv(timeout=1.0)
+        if m is not None and not m.is_error_frame:
+            got.append({"id": m.arbitration_id, "ext": m.is_extended_id, "data": m.data.hex()})
+    bus.shutdown()
+    json.dump(got, open(os.path.join(out_dir, "received.json"), "w"))
+    print(f"received {len(got)}/{len(frames)} frames")
+    sys.exit(0 if got == frames else 1)
+else:
+    deadline = time.monotonic() + 120
+    while not os.path.exists(ready):
+        if time.monotonic() > deadline:
+            sys.exit("receiver never became ready")
+        time.sleep(0.05)
+    bus = can.Bus(interface="socketcan", channel=channel)
+    for f in frames:
+        bus.send(can.Message(arbitration_id=f["id"], is_extended_id=f["ext"],
+                             data=bytes.fromhex(f["data"])))
+        time.sleep(0.002)
+    bus.shutdown()
+    print(f"sent {len(frames)} frames")
+'''
+
+
+def expected_frames(n: int = N_FRAMES) -> list[dict]:
+    """Standard and (every 5th) extended ids, DLC 0..8, distinct payloads."""
+    out = []
+    for i in range(n):
+        ext = i % 5 == 4
+        dlc = i % 9
+        out.append({
+            "id": (0x18DA0000 + i) if ext else (0x100 + i),
+            "ext": ext,
+            "data": bytes((i * 7 + k) & 0xFF for k in range(dlc)).hex(),
+        })
+    return out
+
+
+def guest_steps() -> list[GuestStep]:
+    """The steps of the one vcan0 run. Append new steps here."""
+    return [
+        # plain shell: each Python start costs seconds in the guest
+        GuestStep("env", 'uname -r; "$PY" -V; ip -d link show "$CHANNEL" && '
+                         'grep -qx 280 "/sys/class/net/$CHANNEL/type" && '
+                         '[ $(( $(cat "/sys/class/net/$CHANNEL/flags") & 1 )) -eq 1 ] && echo "$CHANNEL is up"'),
+        GuestStep("candump_start", 'candump -L "$CHANNEL" > "$OUT/trace.log" 2> "$OUT/candump.err" & '
+                                   'echo $! > "$OUT/candump.pid"; sleep 1; kill -0 "$(cat "$OUT/candump.pid")"'),
+        GuestStep("sendrecv",
+                  '"$PY" "$OUT/peer.py" recv "$CHANNEL" "$OUT/frames.json" "$OUT" > "$OUT/recv.log" 2>&1 & '
+                  'rpid=$!; '
+                  '"$PY" "$OUT/peer.py" send "$CHANNEL" "$OUT/frames.json" "$OUT"; src=$?; '
+                  'wait $rpid; rrc=$?; cat "$OUT/recv.log"; echo "send=$src recv=$rrc"; '
+                  '[ $src -eq 0 ] && [ $rrc -eq 0 ]'),
+        GuestStep("candump_stop", 'sleep 0.5; kill -INT "$(cat "$OUT/candump.pid")"; '
+                                  'wait "$(cat "$OUT/candump.pid")"; wc -l < "$OUT/trace.log"'),
+    ]
+
+
+@dataclass
+class VcanRun:
+    mode: str  # "native" or "vm"
+    why: str
+    out_dir: Path
+    steps: dict[str, StepResult]
+    rc: int
+    stdout: str
+    stderr: str
+    duration_s: float
+
+    def step(self, name: str) -> StepResult:
+        r = self.steps[name]
+        assert r.rc is not None, f"step {name} never finished:\n{self.log()}"
+        return r
+
+    def log(self) -> str:
+        return (f"mode={self.mode} rc={self.rc} {self.duration_s:.1f}s\n--- run stdout\n"
+                f"{self.stdout[-3000:]}\n--- run stderr\n{self.stderr[-3000:]}")
+
+
+def _select_mode() -> tuple[str, str]:
+    ok, why = vcan_status(CHANNEL)
+    if not ok and hasattr(os, "geteuid") and os.geteuid() == 0:
+        up, msg = vcan_up(CHANNEL)  # root and a kernel with vcan: just bring it up
+        if up:
+            return "native", msg
+    if ok:
+        return "native", why
+    vm_ok, vm_why = vm_available()
+    if vm_ok:
+        return "vm", f"{why} -> {vm_why}"
+    msg = f"vcan0 not usable natively ({why}), and {vm_why}"
+    if os.environ.get("CI", "").lower() == "true":
+        pytest.fail(f"CI installs the vcan VM tooling, but: {msg}", pytrace=False)
+    pytest.skip(msg)
+
+
+@pytest.fixture(scope="module")
+def vcan_run(tmp_path_factory) -> VcanRun:
+    mode, why = _select_mode()
+    out = tmp_path_factory.mktemp("vcan_run")
+    (out / "peer.py").write_text(PEER_PY)
+    (out / "frames.json").write_text(json.dumps(expected_frames()))
+    steps = guest_steps()
+    cp, results = run_steps(steps, out, in_vm=(mode == "vm"), channel=CHANNEL,
+                            timeout_s=RUN_TIMEOUT_S)
+    run = VcanRun(mode, why, out, results, cp.returncode, cp.stdout or "", cp.stderr or "",
+                  cp.duration_s)
+    print(f"\nvcan run: {run.mode}, {run.duration_s:.1f} s; "
+          + ", ".join(f"{r.name}={r.rc}/{r.seconds}s" for r in results.values()), file=sys.stderr)
+    assert run.rc == 0 and (out / "steps.done").exists(), f"the vcan run did not complete:\n{run.log()}"
+    return run
+
+
+def test_vcan_channel_is_up(vcan_run):
+    r = vcan_run.step("env")
+    assert r.rc == 0, r
+    assert f"{CHANNEL} is up" in r.out, r
+
+
+def test_send_receive_between_two_processes(vcan_run):
+    r = vcan_run.step("sendrecv")
+    assert r.rc == 0, r
+    got = json.loads((vcan_run.out_dir / "received.json").read_text())
+    assert got == expected_frames()
+
+
+def test_candump_trace_has_the_frames(vcan_run):
+    assert vcan_run.step("candump_start").rc == 0, vcan_run.step("candump_start")
+    assert vcan_run.step("candump_stop").rc == 0, vcan_run.step("candump_stop")
+    trace = vcan_run.out_dir / "trace.log"
+    msgs = [m for m in can.LogReader(str(trace)) if not m.is_error_frame]
+    assert all(m.channel == CHANNEL for m in msgs)
+    seen = [{"id": m.arbitration_id, "ext": m.is_extended_id, "data": bytes(m.data).hex()} for m in msgs]
+    assert seen == expected_frames(), f"{len(seen)} frames in {trace}"
+    ts = [m.timestamp for m in msgs]
+    assert ts == sorted(ts) and ts[0] > 1e9  # absolute epoch times, in order

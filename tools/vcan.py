@@ -1,0 +1,225 @@
+"""SocketCAN ``vcan`` helpers: is a channel usable natively, and bring one up.
+
+Backs ``hil vcan status`` and ``hil vcan up`` (see :func:`main_status` and
+:func:`main_up`), and is used by the vcan test to decide between running
+natively and booting a VM (``tools/vm.py``).
+
+Also runnable on its own: ``python -m tools.vcan {status,up} [--channel vcan0]``.
+
+Everything here is local to this machine: SocketCAN sockets and ``ip link``
+only, no network traffic.
+"""
+
+from __future__ import annotations
+
+import argparse
+import errno
+import json
+import os
+import platform
+import shutil
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+__all__ = ["vcan_status", "vcan_up", "main_status", "main_up", "main"]
+
+ARPHRD_CAN = 280  # /sys/class/net/<if>/type of a CAN interface
+IFF_UP = 0x1
+
+_NO_CAN_HINT = "use --bus loopback, or run the vcan0 test in a VM (tools/vm.py)"
+
+
+def _kernel_has_can_modules(module: str = "can") -> bool | None:
+    """True/False if /lib/modules/<running kernel> tells; None if it can't be seen."""
+    moddir = Path("/lib/modules") / platform.release()
+    if not moddir.is_dir():
+        return None
+    builtin = moddir / "modules.builtin"
+    try:
+        if builtin.is_file() and f"/{module}.ko" in builtin.read_text():
+            return True
+    except OSError:
+        pass
+    sub = {"can": "net/can", "vcan": "drivers/net/can"}.get(module, "")
+    return any((moddir / "kernel" / sub).glob(f"{module}.ko*"))
+
+
+def _af_can_problem() -> str | None:
+    """None if an AF_CAN raw socket can be created here, else a one-line reason."""
+    if not sys.platform.startswith("linux"):
+        return f"SocketCAN needs Linux (this is {sys.platform}); {_NO_CAN_HINT}"
+    if not hasattr(socket, "AF_CAN") or not hasattr(socket, "CAN_RAW"):
+        return f"this Python has no AF_CAN support; {_NO_CAN_HINT}"
+    try:
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    except OSError as e:
+        if e.errno in (errno.EAFNOSUPPORT, errno.EPROTONOSUPPORT):
+            return (
+                f"this kernel ({platform.release()}) has no SocketCAN "
+                f"(AF_CAN socket: {e.strerror}); {_NO_CAN_HINT}"
+            )
+        return f"cannot open an AF_CAN socket ({e.strerror or e}); {_NO_CAN_HINT}"
+    s.close()
+    return None
+
+
+def _sysfs(channel: str) -> Path:
+    return Path("/sys/class/net") / channel
+
+
+def _iface_problem(channel: str) -> str | None:
+    """None if the interface exists, is CAN and is up; else a one-line reason."""
+    p = _sysfs(channel)
+    if not p.exists():
+        return f"no interface {channel}; bring it up with `hil vcan up` (needs root)"
+    try:
+        typ = int((p / "type").read_text().strip())
+        flags = int((p / "flags").read_text().strip(), 16)
+    except (OSError, ValueError):
+        return None  # can't tell from sysfs; let the bind decide
+    if typ != ARPHRD_CAN:
+        return f"interface {channel} exists but is not a CAN interface (type {typ})"
+    if not flags & IFF_UP:
+        return f"interface {channel} is down; bring it up with `hil vcan up` (needs root)"
+    return None
+
+
+def vcan_status(channel: str = "vcan0") -> tuple[bool, str]:
+    """Can python-can's ``socketcan`` interface open ``channel`` here, natively?
+
+    Returns ``(usable, reason)``; ``reason`` is a one-line, user-facing message
+    (what is wrong and what to do, or what was found when usable).
+    """
+    problem = _af_can_problem() or _iface_problem(channel)
+    if problem:
+        return False, problem
+    try:
+        import can  # imported late: slow, and not needed to say "no AF_CAN"
+
+        bus = can.Bus(interface="socketcan", channel=channel)
+    except Exception as e:  # noqa: BLE001 - any failure is "not usable", with its text
+        return False, f"python-can cannot open socketcan:{channel} ({type(e).__name__}: {e})"
+    try:
+        bus.shutdown()
+    except Exception:  # noqa: BLE001
+        pass
+    return True, f"socketcan:{channel} is up and can be opened"
+
+
+def _run(cmd: list[str]) -> tuple[int, str]:
+    try:
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=30)
+    except FileNotFoundError:
+        return 127, f"{cmd[0]}: command not found"
+    except subprocess.TimeoutExpired:
+        return 124, f"{' '.join(cmd)}: timed out"
+    return r.returncode, (r.stderr.strip() or r.stdout.strip())
+
+
+def _is_root() -> bool:
+    return hasattr(os, "geteuid") and os.geteuid() == 0
+
+
+def vcan_up(channel: str = "vcan0") -> tuple[bool, str]:
+    """Bring up a virtual CAN interface: ``modprobe vcan; ip link add dev <ch>
+    type vcan; ip link set up <ch>``.
+
+    Idempotent: an interface that is already up is fine. Returns ``(ok,
+    message)`` with a one-line message saying what was done, or why it cannot
+    be done here and what to do instead.
+    """
+    ok, why = vcan_status(channel)
+    if ok:
+        return True, f"{channel} is already up"
+    problem = _af_can_problem()
+    if problem:
+        # Creating the socket auto-loads can.ko where the kernel has it; if
+        # that failed, try explicitly (gives a better error) before giving up.
+        if _is_root() and shutil.which("modprobe") and _kernel_has_can_modules("can"):
+            _run(["modprobe", "can"])
+            _run(["modprobe", "can_raw"])
+            problem = _af_can_problem()
+        if problem:
+            return False, problem
+    if not _is_root():
+        return False, (
+            f"{why}; setting it up needs root: run `sudo hil vcan up` (or: sudo modprobe vcan && "
+            f"sudo ip link add dev {channel} type vcan && sudo ip link set up {channel})"
+        )
+    if shutil.which("ip") is None:
+        return False, "`ip` not found: install iproute2 (apt-get install iproute2)"
+
+    done: list[str] = []
+    if not _sysfs(channel).exists():
+        if not Path("/sys/module/vcan").exists():
+            rc, out = _run(["modprobe", "vcan"])
+            if rc != 0 and not Path("/sys/module/vcan").exists():
+                has = _kernel_has_can_modules("vcan")
+                hint = (
+                    f"this kernel ({platform.release()}) has no vcan module"
+                    if has is False or has is None
+                    else "modprobe vcan failed"
+                )
+                return False, (
+                    f"{hint} ({out or f'modprobe exit {rc}'}); on Ubuntu install "
+                    f"linux-modules-extra-{platform.release()}; else {_NO_CAN_HINT}"
+                )
+            done.append("modprobe vcan")
+        rc, out = _run(["ip", "link", "add", "dev", channel, "type", "vcan"])
+        if rc != 0 and not _sysfs(channel).exists():
+            return False, f"ip link add dev {channel} type vcan failed: {out}"
+        done.append(f"ip link add dev {channel} type vcan")
+    rc, out = _run(["ip", "link", "set", "up", channel])
+    if rc != 0:
+        return False, f"ip link set up {channel} failed: {out}"
+    done.append(f"ip link set up {channel}")
+    ok, why = vcan_status(channel)
+    if not ok:
+        return False, f"{channel} was set up ({'; '.join(done)}) but is still not usable: {why}"
+    return True, f"{channel} is up ({'; '.join(done)})"
+
+
+# --- CLI glue (wired into `hil vcan ...` by tools/cli.py) --------------------
+
+
+def main_status(args: argparse.Namespace) -> int:
+    """``hil vcan status [--channel CH] [--json]``: exit 0 if usable, 1 if not."""
+    channel = getattr(args, "channel", None) or "vcan0"
+    ok, msg = vcan_status(channel)
+    if getattr(args, "json", False):
+        print(json.dumps({"channel": channel, "usable": ok, "reason": msg}))
+    else:
+        print(f"{channel}: {'usable' if ok else 'not usable'}: {msg}")
+    return 0 if ok else 1
+
+
+def main_up(args: argparse.Namespace) -> int:
+    """``hil vcan up [--channel CH] [--json]``: exit 0 if up, 1 if it can't be."""
+    channel = getattr(args, "channel", None) or "vcan0"
+    ok, msg = vcan_up(channel)
+    if getattr(args, "json", False):
+        print(json.dumps({"channel": channel, "ok": ok, "message": msg}))
+    else:
+        print(msg, file=sys.stdout if ok else sys.stderr)
+    return 0 if ok else 1
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options shared by ``status`` and ``up`` (for tools/cli.py to reuse)."""
+    p.add_argument("--channel", default="vcan0", help="SocketCAN interface (default vcan0)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m tools.vcan", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    add_arguments(sub.add_parser("status", help="is the channel usable natively?"))
+    add_arguments(sub.add_parser("up", help="modprobe vcan, add and set up the channel"))
+    args = ap.parse_args(argv)
+    return main_status(args) if args.cmd == "status" else main_up(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
