@@ -604,7 +604,9 @@ def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s
         result["gg_max"] = friction["gg"]["max"]
     if friction["kamm"] is not None:
         result["kamm_max"] = {w: v["max"] for w, v in friction["kamm"].items()}
-    if truth is not None and friction["kamm"] is None:
+    if truth is None:
+        notes.append("no truth CSV (--truth): no Kamm-circle KPIs; g-g from the bus accelerations")
+    elif friction["kamm"] is None:
         notes.append("truth CSV has no per-wheel fx/fy/fz columns: no Kamm-circle KPIs")
     if plots_dir:
         result["plots"], plot_notes = make_plots(Path(plots_dir), decoded, st, info, ctrl, friction, timing)
