@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dbc.limits import BRAKE_TORQUE_MAX_NM, ROAD_WHEEL_ANGLE_MAX_RAD
+
 
 @dataclass
 class Injection:
@@ -36,6 +38,16 @@ class Outcome:
     error: str | None
     injected_failure: bool
     injected_delay: bool
+
+
+def plan_commands(plan_x: np.ndarray, has_brakes: bool) -> np.ndarray:
+    """(N, 5) setpoints for steps 1..N of a plan: road-wheel angle (state 6) and the commanded
+    brake torques Tb_cal (states 11-14, N m), clipped to the shared limits like Controller.command."""
+    plan = np.zeros((len(plan_x) - 1, 5))
+    plan[:, 0] = np.clip(plan_x[1:, 6], -ROAD_WHEEL_ANGLE_MAX_RAD, ROAD_WHEEL_ANGLE_MAX_RAD)
+    if has_brakes:
+        plan[:, 1:] = np.clip(plan_x[1:, 11:15], 0.0, BRAKE_TORQUE_MAX_NM)
+    return plan
 
 
 class SolverWorker:
@@ -96,12 +108,8 @@ class SolverWorker:
         if injected_failure:
             inj.failures_done += 1
         elif result is not None and result.ok:
-            n = ctrl.layout.N
-            plan = np.empty((n, 5))
-            for k in range(n, 0, -1):          # command(1) last: it becomes the Tb_cal memory
-                angle, torques = ctrl.command(k)
-                plan[k - 1, 0] = angle
-                plan[k - 1, 1:] = torques
+            plan = plan_commands(result.plan_x, ctrl.layout.has_brakes)
+            ctrl.command(1)                    # the step that goes out now becomes the Tb_cal memory
         injected_delay = inj._due(job, inj.delay_every, inj.delays_done) and inj.delay_s > 0
         if injected_delay:
             inj.delays_done += 1

@@ -1,0 +1,93 @@
+"""Unit tests of the runtime's pieces: cycle clock, plant safety gate, fault injection."""
+
+import pytest
+
+from dbc.limits import (BRAKE_TORQUE_RATE_MAX_FRONT_NMPS, ECU_CYCLE_S, GATE_COMMAND_TIMEOUT_CYCLES,
+                        ROAD_WHEEL_ANGLE_MAX_RAD, ROAD_WHEEL_RATE_MAX_RADPS)
+from dbc.messages import Command
+from ecu.scheduler import CycleClock
+from ecu.worker import Injection
+from plant.gate import SafetyGate
+
+
+class FakeClock:
+    """Monotonic clock that advances by itself when read (a busy spin moves time on)."""
+    def __init__(self):
+        self.t = 100.0
+
+    def __call__(self):
+        self.t += 1e-5
+        return self.t
+
+
+def test_cycle_clock_ticks_on_absolute_deadlines_and_skips_missed_slots(monkeypatch):
+    clock = FakeClock()
+    monkeypatch.setattr("ecu.scheduler.time.sleep", lambda s: setattr(clock, "t", clock.t + s))
+    cc = CycleClock(0.035, clock=clock)
+    cc.start(100.0)
+    ticks = [cc.wait_next() for _ in range(3)]
+    assert [t.k for t in ticks] == [0, 1, 2]
+    assert [round(t.tick_s, 9) for t in ticks] == [100.0, 100.035, 100.07]
+    assert all(0 <= t.lateness_s < 1e-3 for t in ticks)
+    clock.t = 100.07 + 0.035 * 3.5           # a stall: we wake in the middle of slot 5
+    tick = cc.wait_next()
+    assert tick.skipped == 2 and tick.k == 5  # slots 3 and 4 are gone: counted, never run in a burst
+    assert tick.tick_s == pytest.approx(100.0 + 5 * 0.035)
+    assert tick.lateness_s == pytest.approx(0.0175, abs=1e-4)   # slot 5 starts late (an overrun)
+    assert cc.wait_next().k == 6
+
+
+def _cmd(k, angle=0.0, brakes=(0.0, 0.0, 0.0, 0.0)):
+    return Command(k, angle, brakes)
+
+
+def test_gate_applies_valid_commands_and_rejects_limit_violations():
+    gate = SafetyGate()
+    assert gate.offer(_cmd(0, 0.01, (100.0, 100.0, 50.0, 50.0)), now_s=0.0)
+    assert gate.angle_rad == 0.01 and gate.brake_nm == [100.0, 100.0, 50.0, 50.0]
+    assert not gate.offer(_cmd(1, ROAD_WHEEL_ANGLE_MAX_RAD + 0.05), now_s=0.035)
+    assert gate.rejected["angle_limit"] == 1
+    step = ROAD_WHEEL_RATE_MAX_RADPS * ECU_CYCLE_S
+    assert not gate.offer(_cmd(2, 0.01 + 2.6 * step), now_s=0.07)      # 2 cycles: at most 2 x 1.25 steps
+    assert gate.rejected["angle_rate"] == 1
+    assert gate.offer(_cmd(3, 0.01 + 0.9 * step * 2), now_s=0.105)     # two cycles since the last accepted one
+    jump = 100.0 + 2 * BRAKE_TORQUE_RATE_MAX_FRONT_NMPS * ECU_CYCLE_S
+    assert not gate.offer(_cmd(4, gate.angle_rad, (jump, 100.0, 50.0, 50.0)), now_s=0.14)
+    assert gate.rejected["brake_rate"] == 1
+    assert gate.offer(_cmd(5, gate.angle_rad, (0.0, 0.0, 0.0, 0.0)), now_s=0.175)   # releasing is always allowed
+    assert not gate.offer(_cmd(5, gate.angle_rad), now_s=0.21)                      # the same cycle again
+    assert gate.rejected["out_of_order"] == 1
+    assert not gate.offer(_cmd(6, gate.angle_rad), now_s=1.0, received_at_s=0.5)    # too old when it got here
+    assert gate.rejected["stale"] == 1
+
+
+def test_gate_releases_brakes_with_a_ramp_and_holds_steering_after_the_timeout():
+    gate = SafetyGate()
+    t = 0.0
+    brakes = [0.0, 0.0, 0.0, 0.0]
+    for k in range(20):                                  # ramp up within the rate limit
+        brakes = [min(b + 200.0, 1500.0) for b in brakes]
+        assert gate.offer(_cmd(k, 0.02, tuple(brakes)), now_s=t)
+        t += ECU_CYCLE_S
+        gate.tick(t, ECU_CYCLE_S)
+    held = list(gate.brake_nm)
+    timeout = GATE_COMMAND_TIMEOUT_CYCLES * ECU_CYCLE_S
+    gate.tick(t - ECU_CYCLE_S + timeout * 0.99, 0.002)
+    assert gate.brake_nm == held and not gate.released   # within 3 cycles: still applied
+    release_t = t - ECU_CYCLE_S + timeout + 0.002
+    gate.tick(release_t, 0.002)
+    assert gate.released and gate.timeouts == 1
+    assert all(b < h for b, h in zip(gate.brake_nm, held))
+    for i in range(200):
+        gate.tick(release_t + 0.002 * (i + 1), 0.002)
+    assert gate.brake_nm == [0.0, 0.0, 0.0, 0.0]
+    assert gate.angle_rad == 0.02                        # steering holds
+    assert not gate.offer(_cmd(99, 0.02, (1500.0, 0.0, 0.0, 0.0)), now_s=2.0)  # must ramp up again
+    assert gate.offer(_cmd(100, 0.02, (200.0, 0.0, 0.0, 0.0)), now_s=2.035)
+
+
+def test_injection_schedule():
+    inj = Injection(delay_s=0.015, delay_every=10, start=30, count=3)
+    due = [k for k in range(200) if inj._due(k, inj.delay_every, inj.delays_done) and not setattr(
+        inj, "delays_done", inj.delays_done + 1)]
+    assert due == [30, 40, 50]
