@@ -444,8 +444,12 @@ def control(decoded, info, truth, st) -> dict:
     step_ref = kpi.step_response_kpis(tw, yw, y_final=float(y_ref[-1]), y_initial=float(yw[0])) \
         if tw.size >= 2 else {}
     e_y, e_psi, e_r = y - y_ref, kpi.wrap_angle(yaw - psi_ref), st["yaw_rate_radps"] - r_ref
-    dtc = kpi.distance_to_collision(x, y, yaw, info.lead_rear_x_m, info.lead_center_y_m, info.lead_length_m,
-                                    info.lead_width_m)
+    if info.lead_length_m > 0 and info.lead_width_m > 0:
+        dtc = kpi.distance_to_collision(x, y, yaw, info.lead_rear_x_m, info.lead_center_y_m, info.lead_length_m,
+                                        info.lead_width_m)
+    else:
+        dtc = {"dtc_m": None, "collision": False, "dtc_raw_m": None, "passed": True}
+        notes.append("the scenario announces no lead vehicle (zero length or width): no DTC")
     if not dtc["passed"] and not dtc["collision"]:
         notes.append("the SV's right-front corner never passed the lead's rear within the trace: no DTC")
     beta = kpi.sideslip(vx, st["vy_mps"])
@@ -544,6 +548,8 @@ def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s
     kinds.update({k: int(rejected.get(k, 0)) for k in REJECT_KINDS})
     duration = (decoded["t_last"] or 0.0) - (decoded["t_first"] or 0.0)
     notes = []
+    if not frames:
+        notes.append("the trace holds no readable frames")
     if bad.get(READER_ERROR):
         notes.append("the trace reader stopped on a broken record; the rest of the file was not read")
 
@@ -609,7 +615,10 @@ def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s
     elif friction["kamm"] is None:
         notes.append("truth CSV has no per-wheel fx/fy/fz columns: no Kamm-circle KPIs")
     if plots_dir:
-        result["plots"], plot_notes = make_plots(Path(plots_dir), decoded, st, info, ctrl, friction, timing)
+        try:
+            result["plots"], plot_notes = make_plots(Path(plots_dir), decoded, st, info, ctrl, friction, timing)
+        except OSError as exc:
+            raise AnalyzeError(f"cannot write plots to {plots_dir}: {exc.strerror or exc}") from None
         notes.extend(plot_notes)
     return _clean(result)
 
