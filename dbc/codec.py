@@ -121,7 +121,7 @@ class Packer:
             self._counters[name] = counter
             data[COUNTER_SIGNAL] = counter
             data[CRC_SIGNAL] = 0
-        raw = bytearray(message.encode(data, scaling=True, strict=True))
+        raw = bytearray(message.encode(data, scaling=True, strict=False))   # ranges checked above
         if spec.data_id is not None:
             e2e.protect(spec.data_id, raw)
         return can.Message(arbitration_id=spec.frame_id, data=raw, is_extended_id=False)
@@ -180,7 +180,7 @@ class Receiver:
                     state.counter = counter     # resynchronise: the next frame must follow this one
                     return None
                 self.lost_frames += delta - 1
-        values = self.contract.db.decode_message(spec.frame_id, data, decode_choices=False)
+        values = spec.db_message.decode(data, decode_choices=False)
         for signal in spec.db_message.signals:
             value = values[signal.name]
             if not signal.minimum - 1e-9 <= value <= signal.maximum + 1e-9:

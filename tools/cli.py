@@ -39,6 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--truth", default=None, help="plant ground-truth CSV for g-g and Kamm-circle KPIs")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plots", default=None, metavar="DIR", help="write PNG plots to DIR")
+    p.add_argument("--warmup", type=float, default=0.0, metavar="S", help="leave the first S seconds out of the ECU timing statistics")
 
     p = sub.add_parser("campaign", help="run scenario sets x controllers; report.md + results.json")
     p.add_argument("--set", default="all", help="1 | 2 | 3 | 4 | prebrake | all")

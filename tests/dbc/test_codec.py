@@ -140,3 +140,11 @@ def test_state_group_assembles_only_consistent_samples():
     out = [asm.feed(*rx.feed(f, now=0)) for f in second[:3]]
     assert out[-1] == VehicleState(7, 0.007, 25.0, 0.1, 0.05, 0.01, 12.3, 0.4, 0.01, (99.6, 99.6, 50.0, 50.0),
                                    (80.0, 80.0, 80.5, 80.5), -0.5, 1.2, 300.0)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 0xFFFF), st.binary(min_size=8, max_size=8))
+def test_table_crc_equals_the_library_crc8_sae_j1850(data_id, payload):
+    from crccheck.crc import Crc8SaeJ1850
+    expected = Crc8SaeJ1850.calc(bytes((data_id & 0xFF, data_id >> 8)) + payload[:7])
+    assert e2e.crc8(data_id, payload) == expected
