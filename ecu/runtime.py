@@ -93,12 +93,15 @@ def _pct(values, q):
 
 class EcuRuntime:
     def __init__(self, bus, controller, lockstep=False, injection=None, send_deadline_s=SEND_DEADLINE_S,
-                 stale_s=STATE_STALE_S, max_cycles=None):
+                 stale_s=STATE_STALE_S, max_cycles=None, time_dilation=1.0):
         self.bus = bus
         self.controller = controller
         self.lockstep = lockstep
-        self.send_deadline_s = send_deadline_s
-        self.stale_s = stale_s
+        self.time_dilation = time_dilation      # wall s per model s (emulated guests); scales every wall-clock bound
+        self.period_s = ECU_CYCLE_S * time_dilation
+        self.send_deadline_s = send_deadline_s * time_dilation
+        self.stale_s = stale_s * time_dilation
+        self.late_start_s = LATE_START_S * time_dilation
         self.max_cycles = max_cycles
         self.inputs = InputMonitor(bus)
         self.worker = SolverWorker(controller, injection or Injection())
@@ -140,7 +143,7 @@ class EcuRuntime:
         return float(row[0]), row[1:].copy()
 
     def _safe_command(self):
-        release = FAULT_BRAKE_RELEASE_NMPS * ECU_CYCLE_S
+        release = FAULT_BRAKE_RELEASE_NMPS * ECU_CYCLE_S      # per cycle, in model time
         return self.sent_angle, np.maximum(self.sent_brake - release, 0.0)
 
     def _telemetry(self, k, solver_status, outcome, latency_s, input_age_s, lateness_s, scenario, state):
@@ -174,7 +177,7 @@ class EcuRuntime:
         c = self.counters
         c.cycles += 1
         c.max_lateness_s = max(c.max_lateness_s, lateness_s)
-        if lateness_s > LATE_START_S and not self.lockstep:
+        if lateness_s > self.late_start_s and not self.lockstep:
             c.overruns += 1
         if self.lockstep:
             state, state_rx, scenario = self.inputs.latest()
@@ -252,13 +255,13 @@ class EcuRuntime:
             self.rss.append(rt.rss_bytes())
 
     def run_realtime(self):
-        clock = CycleClock(ECU_CYCLE_S)
+        clock = CycleClock(self.period_s)
         clock.start()
         while not self.stop_requested and (self.max_cycles is None or self.counters.cycles < self.max_cycles):
             tick = clock.wait_next()
             self.counters.skipped_slots += tick.skipped
             self.cycle(tick.k, tick.tick_s, tick.lateness_s)
-            self._gc_in_slack(tick.k, clock.t0 + clock.k * ECU_CYCLE_S)
+            self._gc_in_slack(tick.k, clock.t0 + clock.k * self.period_s)
 
     def run_lockstep(self):
         last_step = None
@@ -294,7 +297,7 @@ class EcuRuntime:
     def summary(self, wall_s: float, cpu_s: float) -> dict:
         c, h = self.counters, self.history
         sent = h.valid("sent_s")
-        periods = np.diff(sent) if len(sent) > 1 else np.array([])
+        periods = np.diff(sent) / self.time_dilation if len(sent) > 1 else np.array([])
         solve = h.valid("solve_s")
         return {
             "controller": self.controller.name, "mode": "lockstep" if self.lockstep else "realtime",
@@ -335,7 +338,8 @@ def main(args) -> int:
     injection = Injection(delay_s=args.inject_delay_ms / 1e3, delay_every=args.inject_delay_every,
                           fail_every=args.inject_failure_every, start=args.inject_start, count=args.inject_count)
     runtime = EcuRuntime(bus, controller, lockstep=args.lockstep, injection=injection,
-                         send_deadline_s=args.send_deadline_ms / 1e3, max_cycles=args.cycles)
+                         send_deadline_s=args.send_deadline_ms / 1e3, max_cycles=args.cycles,
+                         time_dilation=args.time_dilation)
 
     def _stop(signum, frame):
         runtime.stop_requested = True

@@ -28,6 +28,8 @@ def build_parser():
                    help="real time: hold the initial state until ECU status frames appear, at most S seconds")
     p.add_argument("--noise", action="store_true", help="add sensor noise and bias to the published states")
     p.add_argument("--seed", type=int, default=None, help="noise seed")
+    p.add_argument("--time-dilation", type=float, default=1.0, metavar="F",
+                   help="real time slowed by F (wall s per simulated s), for emulated machines; the ECU needs the same F")
     p.add_argument("--silence-at", type=float, default=None, metavar="S", help="test hook: stop publishing at sim time S")
     p.add_argument("--silence-for", type=float, default=0.0, metavar="S", help="test hook: ... for S seconds")
 

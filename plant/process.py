@@ -8,7 +8,6 @@ Commands pass the SafetyGate before they reach the actuators.
 """
 
 import json
-import os
 import signal
 import sys
 import threading
@@ -30,7 +29,7 @@ REPUBLISH_WAIT_S = 0.2               # while waiting for the ECU, re-announce th
 
 class PlantProcess:
     def __init__(self, bus, scenario, params, lockstep=False, truth_path=None, wait_for_ecu_s=30.0,
-                 silence_at_s=None, silence_for_s=0.0, noise=False, seed=None):
+                 silence_at_s=None, silence_for_s=0.0, noise=False, seed=None, time_dilation=1.0):
         from plant.vehicle import VehicleSim
         self.bus = bus
         self.scenario = scenario
@@ -38,6 +37,7 @@ class PlantProcess:
         self.sim = VehicleSim(params, scenario, seed=seed, noise=noise)
         self.lockstep = lockstep
         self.wait_for_ecu_s = wait_for_ecu_s
+        self.time_dilation = time_dilation   # wall seconds per simulated second (emulated guests: > 1)
         self.silence = (silence_at_s, silence_at_s + silence_for_s) if silence_at_s is not None else None
         self.packer = Packer()
         self.receiver = Receiver(accept=messages.COMMAND_MESSAGES + messages.ECU_TELEMETRY_MESSAGES)
@@ -124,30 +124,33 @@ class PlantProcess:
             if waited % round(SCENARIO_PERIOD_S / STATE_PERIOD_S) == 0:
                 self.publish_scenario()
             waited += 1
-            self._ecu_seen.wait(STATE_PERIOD_S)
+            self._ecu_seen.wait(STATE_PERIOD_S * self.time_dilation)
         sim_steps_per_tick = TICK_S / self.sim.dt_s
+        dil = self.time_dilation
+        tick_wall = TICK_S * dil
         t0 = time.monotonic()
         k = 0
         next_state_t = 0.0
         next_scenario_t = 0.0
         duration = self.scenario.duration_s
         while not self.stop_requested and self.sim.time_s < duration - 1e-9:
-            tick = t0 + k * TICK_S
+            tick = t0 + k * tick_wall
             delay = tick - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
             now = time.monotonic()
             lateness = now - tick
             self.max_lateness_s = max(self.max_lateness_s, lateness)
-            if lateness > TICK_S:
+            if lateness > tick_wall:
                 self.overruns += 1
+            model_now = (now - t0) / dil          # the gate judges freshness on the model's clock
             while self._inbox:
                 command, received_at = self._inbox.popleft()
-                self.gate.offer(command, now, received_at)
-            self.gate.tick(now, TICK_S)
+                self.gate.offer(command, model_now, (received_at - t0) / dil)
+            self.gate.tick(model_now, TICK_S)
             self._apply_gate()
             # integrate up to the wall clock: the world does not wait for a late plant
-            due = int(round((now - t0) / self.sim.dt_s)) - self.sim.step_count
+            due = int(round(model_now / self.sim.dt_s)) - self.sim.step_count
             for _ in range(max(0, min(due, int(50 * sim_steps_per_tick)))):
                 self._step()
                 if self.sim.time_s >= next_state_t - 1e-9:
@@ -156,7 +159,7 @@ class PlantProcess:
                 if self.sim.time_s >= next_scenario_t - 1e-9:
                     self.publish_scenario()
                     next_scenario_t += SCENARIO_PERIOD_S
-            k = max(k + 1, int((time.monotonic() - t0) / TICK_S))   # late: skip ticks, never burst
+            k = max(k + 1, int((time.monotonic() - t0) / tick_wall))   # late: skip ticks, never burst
 
     def run_lockstep(self):
         steps_per_cycle = int(round(ECU_CYCLE_S / self.sim.dt_s))
@@ -227,7 +230,7 @@ def main(args) -> int:
         return 2
     process = PlantProcess(bus, scenario, params, lockstep=args.lockstep, truth_path=args.truth,
                            wait_for_ecu_s=args.wait_for_ecu, silence_at_s=args.silence_at, silence_for_s=args.silence_for,
-                           noise=args.noise, seed=args.seed)
+                           noise=args.noise, seed=args.seed, time_dilation=args.time_dilation)
 
     def _stop(signum, frame):
         process.stop_requested = True

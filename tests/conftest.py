@@ -1,12 +1,10 @@
 """Shared fixtures: a private loopback bus per test session (its own port, so parallel
 sessions and a developer's running demo never share a bus)."""
 
-import os
 import socket
 
 import pytest
 
-from dbc import loopback
 
 
 def _free_port() -> int:
@@ -20,7 +18,6 @@ def loopback_spec():
     """A running loopback bus server on a free port; stopped at the end of the session."""
     import subprocess
     import sys
-    import time
     port = _free_port()
     proc = subprocess.Popen([sys.executable, "-m", "dbc.loopback", "--port", str(port), "--idle-exit-s", "-1"],
                             stdout=subprocess.PIPE, text=True)

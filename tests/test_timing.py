@@ -14,7 +14,6 @@ server share two cores with the test runner):
 """
 
 import csv
-from pathlib import Path
 
 import can
 import numpy as np
