@@ -64,16 +64,17 @@ class InputMonitor:
         with self._lock:
             return self.state, self.state_rx_s, self.scenario
 
-    def wait_new_state(self, after_step: int | None, timeout_s: float):
-        """Lockstep: block until a snapshot with plant_step > after_step arrives (or timeout)."""
+    def wait_new_state(self, after_snapshot: int, timeout_s: float):
+        """Lockstep: block until snapshot number `after_snapshot` + 1 (or later) has arrived.
+        Returns (state, snapshot number, scenario); state None on timeout."""
         deadline = self.clock() + timeout_s
         with self._new_state:
-            while self.state is None or (after_step is not None and self.state.plant_step <= after_step):
+            while self.snapshots <= after_snapshot:
                 remaining = deadline - self.clock()
                 if remaining <= 0 or self._stop:
-                    return None, None, self.scenario
+                    return None, self.snapshots, self.scenario
                 self._new_state.wait(remaining)
-            return self.state, self.state_rx_s, self.scenario
+            return self.state, self.snapshots, self.scenario
 
     @property
     def rejected_frames(self) -> int:

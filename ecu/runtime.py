@@ -264,18 +264,22 @@ class EcuRuntime:
             self._gc_in_slack(tick.k, clock.t0 + clock.k * self.period_s)
 
     def run_lockstep(self):
-        last_step = None
-        k = 0
+        """A cycle per new plant sample; a re-announced sample (same plant_step, sent while the
+        plant waits for its first command) is used only while no command has gone out for it."""
+        seen, commanded_step, k = 0, None, 0
         idle_since = time.monotonic()
         while not self.stop_requested and (self.max_cycles is None or self.counters.cycles < self.max_cycles):
-            state, _, _ = self.inputs.wait_new_state(last_step, 0.5)
+            state, seen, _ = self.inputs.wait_new_state(seen, 0.5)
             if state is None:
                 if self.had_valid_inputs and time.monotonic() - idle_since > LOCKSTEP_IDLE_EXIT_S:
                     break
                 continue
             idle_since = time.monotonic()
-            last_step = state.plant_step
+            if commanded_step is not None and state.plant_step <= commanded_step:
+                continue
             self.cycle(k, state.sim_time_s, 0.0)
+            if self.had_valid_inputs:
+                commanded_step = state.plant_step
             k += 1
             self._gc_in_slack(k, float("inf"))
 

@@ -33,7 +33,7 @@ def run_one(scenario: str, controller: str, run_dir: Path, lockstep: bool) -> di
                           plant_timeout_s=300.0)
         if run["plant"] is None or run["plant"].get("error") or run["ecu"] is None:
             raise RuntimeError((run["plant"] or {}).get("error") or f"run incomplete; logs in {run_dir}")
-        kpis = analyze(run["trace"], truth_path=run["truth"], plots_dir=str(run_dir / "plots"))
+        kpis = analyze(run["trace"], truth_path=run["truth"])   # per-run plots: `hil analyze RUN/trace.log --plots`
         ecu = run["ecu"]
         scen = kpis.get("scenario") or {}
         result = {**{k: v for k, v in kpis.items() if not isinstance(v, (dict, list))},

@@ -80,6 +80,8 @@ def run_session(bus_spec: str, scenario: str, controller: str, out_dir, lockstep
                 plant_timeout_s: float = 120.0, kill_ecu_at_s: float | None = None) -> dict:
     """Run plant + ECU (+ recorder) to the end of the scenario. Returns paths and both summaries.
     `kill_ecu_at_s`: test hook, SIGKILL the ECU this many wall seconds after the plant starts."""
+    from ecu import codegen
+    codegen.build(controller, progress=True)     # a no-op when cached; never inside the timed run
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONUNBUFFERED="1")
@@ -100,7 +102,8 @@ def run_session(bus_spec: str, scenario: str, controller: str, out_dir, lockstep
             ecu, log = _start([PY, "-m", "ecu.cli", "run", "--bus", spec, "--controller", controller,
                                "--summary", str(paths["ecu_summary"]), *mode, *ecu_args], out / "ecu.txt", env=env)
             procs.append((ecu, log))
-            _wait_for_line(out / "ecu.txt", "ecu:", ecu, 600)      # first use may build the solver
+            # no need to wait for the ECU: the plant holds its initial state until ECU status frames
+            # appear (real time) or advances only on commands (lockstep)
             plant_cmd = [PY, "-m", "plant.cli", "run", "--bus", spec, "--scenario", scenario,
                          "--summary", str(paths["plant_summary"]), *mode, *plant_args]
             if truth:
