@@ -3,7 +3,7 @@
     ecu.codegen.build("planar", progress=True, force=False) -> Path of the .so
 
 The cache key is a hash of everything that shapes the binary: the model/OCP source
-files, the config files' bytes, the CasADi version, the compiler and its flags, and the
+files, the config files' parsed contents, the CasADi version, the compiler and its flags, and the
 patch version. Artifacts live in $HIL_CACHE_DIR (default ~/.cache/hil-nmpc), never in the
 repository; a build goes to a temporary directory and is renamed into place, under a
 file lock, so concurrent builders (parallel tests, two ECUs) are safe.
@@ -24,6 +24,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import tomllib
 from functools import lru_cache
 from pathlib import Path
 
@@ -63,8 +64,10 @@ def cache_key(controller: str) -> str:
     tun = calibration.load_tuning()
     h = hashlib.sha256()
     h.update(f"controller={controller}\n".encode())
-    for f in SOURCES + CONFIGS:
+    for f in SOURCES:
         h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
+    for f in CONFIGS:  # parsed contents: comments and layout do not force a rebuild
+        h.update(f.name.encode() + b"\0" + json.dumps(tomllib.loads(f.read_text()), sort_keys=True).encode())
     h.update(f"casadi={importlib.metadata.version('casadi')}\n".encode())
     cc = tun.build["cc"]
     h.update(f"cc={cc} {_compiler_version(cc)} flags={tun.build['cflags']}\n".encode())

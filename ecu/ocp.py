@@ -115,6 +115,11 @@ def build_nlp(name: str, veh: Vehicle | None = None, tun: Tuning | None = None):
         sl = U[k][lay.nc:]
         res.append(ca.sqrt(tun.soft_l2) * sl)
         lin = lin + tun.soft_l1 * ca.sum1(sl)
+        if lay.has_brakes and k > 0:
+            # linear brake cost: makes Tb_cal >= 0 a strongly active bound when braking does
+            # not pay (a purely quadratic cost has a zero multiplier there and the IPM
+            # then parks the torque ~tol above zero instead of at it)
+            lin = lin + w["brake_torque_l1"] * L.TORQUE_SCALE_NM * ca.sum1(X[k][11:15])
     res += _stage_residuals(lay, X[lay.N], P, lay.N, w, scale=w["terminal_scale"], y_weight=w["terminal_y"])
     r = ca.vertcat(*res)
     f = ca.sumsqr(r) + lin

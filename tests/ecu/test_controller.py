@@ -40,8 +40,10 @@ def test_zero_reference_straight_gives_zero_plan(controllers, name):
     angle, tb = ctrl.command()
     assert abs(angle) < 1e-6
     if ctrl.layout.has_brakes:
-        assert np.max(np.abs(res.plan_x[:, 7:15])) < 1.0    # N m
-    assert max(tb) < 1.0
+        # far end of the horizon: the IPM stops at an absolute tolerance of 1e-4 (kN m
+        # units) on bounds that are only weakly active, a few N m out of 4900
+        assert np.max(np.abs(res.plan_x[:, 7:15])) < 10.0   # N m
+    assert max(tb) < 0.1                                      # the command itself
 
 
 @pytest.mark.parametrize("name", CONTROLLERS)
@@ -133,6 +135,11 @@ def test_plan_satisfies_constraints(controllers, name, case):
     for _ in range(4):
         res = ctrl.solve(state(**MID_MANOEUVRE), sc)
         assert res.ok, res.status
+    if case == "low_mu":
+        # saturated case: one RTI step is a Newton step from the last linearisation, so
+        # check the converged plan (the closed loop re-linearises every 35 ms)
+        res = ctrl.iterate_in_place(15)
+        assert res.ok, res.status
     w = ctrl._c.x.copy()
     X, U = lay.split(w)
     tol = 1e-6
@@ -151,7 +158,7 @@ def test_plan_satisfies_constraints(controllers, name, case):
     path = nlp["path"]
     for k in range(1, lay.N):
         rows = np.array(path(X[k], U[k], ctrl._c.p)).ravel()   # rows already include -s
-        assert np.all(rows <= 0.05), (k, rows)
+        assert np.all(rows <= (0.05 if case == "nominal" else 2e-3)), (k, rows)
     assert np.all(res.plan_slack >= -tol)
     if case == "nominal":
         assert res.max_slack < 1e-3
