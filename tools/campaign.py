@@ -37,13 +37,13 @@ def run_one(scenario: str, controller: str, run_dir: Path, lockstep: bool) -> di
         ecu = run["ecu"]
         scen = kpis.get("scenario") or {}
         result = {**{k: v for k, v in kpis.items() if not isinstance(v, (dict, list))},
-                  "scenario": scenario, "controller": controller, "set": scen.get("set_id"), "scenario_info": scen,
+                  "scenario": Path(scenario).stem, "controller": controller, "set": scen.get("set_id"), "scenario_info": scen,
                   "deadline_misses": ecu["deadline_misses"], "solver_failures": ecu["solver_failures"],
                   "fallback_cycles": ecu["fallback_cycles"], "solve_ms_p50": ecu["solve_ms_p50"],
                   "solve_ms_p99": ecu["solve_ms_p99"], "solve_ms_max": ecu["solve_ms_max"],
                   "gate_rejected": run["plant"]["gate"]["rejected_total"], "ok": True}
     except Exception as exc:   # a failed run is a row in the table, not the end of the campaign
-        result = {"scenario": scenario, "controller": controller, "ok": False,
+        result = {"scenario": Path(scenario).stem, "controller": controller, "ok": False,
                   "error": f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}",
                   "traceback": traceback.format_exc(limit=3)}
     result["wall_s"] = round(time.monotonic() - t0, 2)
@@ -51,7 +51,10 @@ def run_one(scenario: str, controller: str, run_dir: Path, lockstep: bool) -> di
     return result
 
 
-def campaign(set_arg="all", controllers=("planar", "nl-bicycle", "lin-bicycle"), mode="lockstep", jobs=2, out_dir="out/campaign"):
+def campaign(set_arg="all", controllers=("planar", "nl-bicycle", "lin-bicycle"), mode="lockstep", jobs=2, out_dir="out/campaign",
+             scenarios=None):
+    """Run every scenario of `set_arg` (or the explicit `scenarios`: names or .toml paths) with
+    every controller; returns a summary and writes report.md / results.json into out_dir."""
     from ecu import codegen
     from tools.report import write_report
     out = Path(out_dir)
@@ -59,9 +62,9 @@ def campaign(set_arg="all", controllers=("planar", "nl-bicycle", "lin-bicycle"),
     for controller in controllers:
         codegen.build(controller, progress=True)
     todo, results = [], []
-    for scenario in scenarios_for(set_arg):
+    for scenario in (scenarios or scenarios_for(set_arg)):
         for controller in controllers:
-            run_dir = out / "runs" / f"{scenario}__{controller}"
+            run_dir = out / "runs" / f"{Path(scenario).stem}__{controller}"
             done = run_dir / "result.json"
             if done.exists():
                 previous = json.loads(done.read_text())
@@ -92,7 +95,16 @@ def main(args) -> int:
         print(f"hil campaign: unknown controller(s) {', '.join(unknown)}; choose from {', '.join(CONTROLLERS)}", file=sys.stderr)
         return 2
     try:
-        summary = campaign(args.set, controllers, args.mode, args.jobs, args.output)
+        scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()] if args.scenarios else None
+        if scenarios:
+            from plant.scenario import ScenarioError, load_scenario
+            try:
+                for name in scenarios:
+                    load_scenario(name)
+            except ScenarioError as exc:
+                print(f"hil campaign: {exc}", file=sys.stderr)
+                return 2
+        summary = campaign(args.set, controllers, args.mode, args.jobs, args.output, scenarios)
     except ValueError as exc:
         print(f"hil campaign: {exc}", file=sys.stderr)
         return 2

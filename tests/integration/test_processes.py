@@ -1,0 +1,70 @@
+"""ECU and plant as separate processes on the loopback bus, in lockstep (deterministic)."""
+
+import json
+from pathlib import Path
+
+import can
+import pytest
+
+from dbc import messages
+from dbc.codec import Receiver
+from plant.scenario import load_scenario
+from tools.campaign import campaign
+from tools.session import run_session
+
+pytestmark = pytest.mark.slow
+
+
+def _short_scenario(tmp_path: Path, name: str, **changes) -> str:
+    text = Path(load_scenario("nominal").path).read_text()
+    lines = []
+    for line in text.splitlines():
+        key = line.split("=")[0].strip()
+        if key in changes:
+            line = f"{key} = {changes[key]}"
+        lines.append(line)
+    path = tmp_path / f"{name}.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return str(path)
+
+
+def _commands(trace):
+    rx, asm, out = Receiver(), messages.command_assembler(), []
+    for frame in can.LogReader(str(trace)):
+        accepted = rx.feed(frame, now=frame.timestamp)
+        if accepted:
+            cmd = asm.feed(*accepted)
+            if cmd is not None:
+                out.append(cmd)
+    return out, rx
+
+
+def test_lockstep_runs_are_deterministic_and_change_lane(tmp_path):
+    scenario = _short_scenario(tmp_path, "short", duration_s=3.5)
+    a = run_session("loopback", scenario, "planar", tmp_path / "a", lockstep=True)
+    b = run_session("loopback", scenario, "planar", tmp_path / "b", lockstep=True)
+    assert a["plant"]["error"] is None and a["plant"]["sim_time_s"] == pytest.approx(3.5)
+    cmd_a, rx_a = _commands(a["trace"])
+    cmd_b, _ = _commands(b["trace"])
+    assert rx_a.rejected_total == 0
+    # 100 cycles of 35 ms, plus the ECU's answer to the final sample after which the plant stops
+    assert len(cmd_a) == 101 and cmd_a == cmd_b          # same commands, bit for bit
+    assert max(c.road_wheel_angle_cmd_rad for c in cmd_a) > 0.02   # it does steer left into the manoeuvre
+    assert a["ecu"]["deadline_misses"] == 0 and a["ecu"]["solver_failures"] == 0
+    assert a["plant"]["gate"]["rejected_total"] == 0 and a["plant"]["gate"]["accepted"] == 100
+
+
+def test_campaign_of_two_short_runs_end_to_end_and_resumable(tmp_path):
+    scenarios = [_short_scenario(tmp_path, "fast_a", duration_s=6.0),
+                 _short_scenario(tmp_path, "fast_b", duration_s=6.0, mu=0.6)]
+    out = tmp_path / "campaign"
+    summary = campaign(controllers=("planar",), jobs=2, out_dir=out, scenarios=scenarios)
+    assert summary["runs"] == 2 and summary["failed"] == 0 and summary["ran_now"] == 2
+    results = json.loads((out / "results.json").read_text())["runs"]
+    assert {r["scenario"] for r in results} == {"fast_a", "fast_b"}
+    for r in results:
+        assert r["ok"] and r["collision"] is False and r["dtc_m"] > 0.0
+        assert r["scenario_info"]["mu_nominal"] in (0.9, 0.6)
+    assert (out / "report.md").read_text().count("fast_") >= 2
+    again = campaign(controllers=("planar",), jobs=2, out_dir=out, scenarios=scenarios)
+    assert again["ran_now"] == 0 and again["runs"] == 2          # finished runs are skipped
