@@ -69,11 +69,15 @@ def _sysfs(channel: str) -> Path:
     return Path("/sys/class/net") / channel
 
 
-def _iface_problem(channel: str) -> str | None:
-    """None if the interface exists, is CAN and is up; else a one-line reason."""
+def _up_cmd(channel: str) -> str:
+    return "hil vcan up" + ("" if channel == "vcan0" else f" --channel {channel}")
+
+
+def _iface_state(channel: str) -> str | None:
+    """None if the interface exists, is CAN and is up; else what is wrong (short)."""
     p = _sysfs(channel)
     if not p.exists():
-        return f"no interface {channel}; bring it up with `hil vcan up` (needs root)"
+        return f"no interface {channel}"
     try:
         typ = int((p / "type").read_text().strip())
         flags = int((p / "flags").read_text().strip(), 16)
@@ -82,8 +86,15 @@ def _iface_problem(channel: str) -> str | None:
     if typ != ARPHRD_CAN:
         return f"interface {channel} exists but is not a CAN interface (type {typ})"
     if not flags & IFF_UP:
-        return f"interface {channel} is down; bring it up with `hil vcan up` (needs root)"
+        return f"interface {channel} is down"
     return None
+
+
+def _iface_problem(channel: str) -> str | None:
+    state = _iface_state(channel)
+    if state is None or "not a CAN interface" in state:
+        return state
+    return f"{state}; bring it up with `{_up_cmd(channel)}` (needs root)"
 
 
 def vcan_status(channel: str = "vcan0") -> tuple[bool, str]:
@@ -143,10 +154,14 @@ def vcan_up(channel: str = "vcan0") -> tuple[bool, str]:
             problem = _af_can_problem()
         if problem:
             return False, problem
+    state = _iface_state(channel)
+    if state and "not a CAN interface" in state:
+        return False, f"{state}: choose another --channel"
     if not _is_root():
         return False, (
-            f"{why}; setting it up needs root: run `sudo hil vcan up` (or: sudo modprobe vcan && "
-            f"sudo ip link add dev {channel} type vcan && sudo ip link set up {channel})"
+            f"{state or why}, and setting it up needs root: run `sudo {_up_cmd(channel)}` "
+            f"(or: sudo modprobe vcan && sudo ip link add dev {channel} type vcan && "
+            f"sudo ip link set up {channel})"
         )
     if shutil.which("ip") is None:
         return False, "`ip` not found: install iproute2 (apt-get install iproute2)"

@@ -277,10 +277,15 @@ class GuestStep:
     writable), ``$PY`` (the host's python), ``$CHANNEL`` (e.g. vcan0),
     ``$REPO`` (repository root), plus those of :func:`guest_env` in the VM.
     A failing step does not stop the later ones.
+
+    ``timeout_s``: if set, the step runs in a child shell under coreutils
+    ``timeout`` (status 124 when it hits it); such a step cannot leave
+    background jobs or shell variables for later steps.
     """
 
     name: str
     command: str
+    timeout_s: float | None = None
 
 
 @dataclass
@@ -314,11 +319,14 @@ def build_steps_script(steps: Sequence[GuestStep], out_dir: str | os.PathLike,
     ]
     for st in steps:
         n = st.name
+        body = st.command.rstrip("\n") or ":"
+        if st.timeout_s is not None:
+            body = f"timeout -k 5 {st.timeout_s:g} /bin/sh -c {shlex.quote(body)}"
         lines += [
             f"echo '== step {n}' >&2",
             "t0=$(now)",
             "{",
-            st.command.rstrip("\n"),
+            body,
             f'}} > "$OUT/{n}.out" 2> "$OUT/{n}.err" < /dev/null',
             f'echo $? > "$OUT/{n}.rc"',
             f'echo "$(now) $t0" | awk \'{{printf "%.3f\\n", $1 - $2}}\' > "$OUT/{n}.time"',
