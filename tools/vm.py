@@ -24,7 +24,10 @@ The guest:
     slower than native: test function, not deadlines. Python takes ~9 s to
     import python-can + cantools there.
 
-Measured here (2 vCPUs, TCG): ~22 s for a boot that runs ``true``.
+Measured here (2 vCPUs, TCG, 2-core host): 20-22 s for a boot that runs ``true``;
+tests/test_vcan_vm.py's whole run 52 s on a quiet host, 95-125 s while the
+host's 2 cores were busy with other work (Python start-up in the guest is the
+cost that varies: 5-9 s for ``python3 -c pass``, 9-27 s for ``import can``).
 
 ``python -m tools.vm [--timeout S] -- COMMAND...`` runs a command from a shell.
 """
