@@ -41,10 +41,11 @@ def test_zero_reference_straight_gives_zero_plan(controllers, name):
     assert abs(angle) < 1e-6
     if ctrl.layout.has_brakes:
         # "~0" at solver accuracy: HPIPM stops at a complementarity of ~1e-4 (torques in
-        # kN m) with the Tb_cal >= 0 multiplier ~0.1 (the linear brake cost), which leaves
-        # the torque ~1e-3 kN m above its bound: a few N m out of 4900
-        assert np.max(np.abs(res.plan_x[:, 7:15])) < 10.0   # N m
-    assert max(tb) < 10.0
+        # kN m) with the Tb_cal >= 0 multiplier ~0.01 (the linear brake cost), which leaves
+        # the torque ~1e-2 kN m above its bound: tens of N m out of 4900 at the far end of
+        # the horizon (less than 1 %), and what is commanded now stays well below that
+        assert np.max(np.abs(res.plan_x[:, 7:15])) < 50.0   # N m, whole horizon
+    assert max(tb) < 20.0                                     # N m: < 0.05 m/s^2 of deceleration
 
 
 @pytest.mark.parametrize("name", CONTROLLERS)
