@@ -28,7 +28,7 @@ import tomllib
 from functools import lru_cache
 from pathlib import Path
 
-from ecu import calibration, layout as L
+from ecu import blasfeo, calibration, layout as L
 from ecu.codegen_patch import PATCH_VERSION, apply_all
 
 _ROOT = Path(__file__).resolve().parent
@@ -72,6 +72,7 @@ def cache_key(controller: str) -> str:
     cc = tun.build["cc"]
     h.update(f"cc={cc} {_compiler_version(cc)} flags={tun.build['cflags']}\n".encode())
     h.update(f"patch={PATCH_VERSION}\n".encode())
+    h.update(f"blasfeo={'haswell-' + blasfeo.VERSION if blasfeo.wanted(_blasfeo_mode(tun)) else 'wheel'}\n".encode())
     return h.hexdigest()[:16]
 
 
@@ -105,11 +106,22 @@ def generate_c(controller: str, out_dir: Path, nf: bool | None = None) -> Path:
     return c_file
 
 
-def compile_c(c_file: Path, so_file: Path) -> list:
+def _blasfeo_mode(tun) -> str:
+    return str(tun.build.get("blasfeo", "auto"))
+
+
+def compile_c(c_file: Path, so_file: Path, tuned_blasfeo: Path | None = None) -> list:
+    """Compile the solver; with `tuned_blasfeo`, link it and a copy of the wheel's HPIPM staged
+    next to the .so (rpath $ORIGIN), else the casadi wheel's libraries in place."""
     tun = calibration.load_tuning()
     cdir = casadi_dir()
+    if tuned_blasfeo is not None:
+        blasfeo.stage(tuned_blasfeo, cdir, so_file.parent)
+        libs = [f"-L{so_file.parent}", "-Wl,-rpath,$ORIGIN"]
+    else:
+        libs = [f"-L{cdir}", f"-Wl,-rpath,{cdir}"]
     cmd = [tun.build["cc"], *tun.build["cflags"], f"-I{cdir / 'include'}", str(c_file), "-o", str(so_file),
-           f"-L{cdir}", f"-Wl,-rpath,{cdir}", "-lhpipm", "-lblasfeo", "-lm"]
+           *libs, "-lhpipm", "-lblasfeo", "-lm"]
     r = subprocess.run(cmd, capture_output=True, text=True)
     if r.returncode != 0:
         raise RuntimeError(f"compiling {c_file} failed ({' '.join(cmd)}):\n{r.stderr[-4000:]}")
@@ -139,12 +151,16 @@ def build(controller: str, progress: bool = True, force: bool = False) -> Path:
                            f"{time.monotonic() - t0:.1f} s")
             _say(progress, f"[ecu build {controller}] 2/3 compiling with {calibration.load_tuning().build['cc']} "
                            "(tens of seconds) ...")
+            tuned, blas_note = None, "the casadi wheel's generic BLASFEO ([build] blasfeo = 'wheel')"
+            if blasfeo.wanted(_blasfeo_mode(calibration.load_tuning())):
+                tuned, blas_note = blasfeo.tuned_library(root, casadi_dir(), lambda m: _say(progress, f"[ecu build {controller}]     {m}"))
+            _say(progress, f"[ecu build {controller}]     linear algebra: {blas_note}")
             t1 = time.monotonic()
-            cmd = compile_c(c_file, tmp / so.name)
+            cmd = compile_c(c_file, tmp / so.name, tuned)
             _say(progress, f"[ecu build {controller}]     compiled in {time.monotonic() - t1:.1f} s")
             meta = dict(controller=controller, key=cache_key(controller), nx=lay.nx, nu=lay.nu, nw=lay.nw,
                         ng=lay.ng, np=lay.np, N=lay.N, casadi=importlib.metadata.version("casadi"),
-                        patch=PATCH_VERSION, compile=cmd, built_unix=time.time())
+                        patch=PATCH_VERSION, compile=cmd, blasfeo=blas_note, built_unix=time.time())
             (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
             if final.exists():
                 shutil.rmtree(final)
