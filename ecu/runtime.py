@@ -333,7 +333,13 @@ def main(args) -> int:
     if args.controller not in CONTROLLERS:
         print(f"ecu run: unknown controller {args.controller!r}; choose one of {', '.join(CONTROLLERS)}", file=sys.stderr)
         return 2
-    controller = Controller.load(args.controller, build_if_missing=True, progress=True)
+    try:
+        controller = Controller.load(args.controller, build_if_missing=True, progress=True)
+    except (OSError, RuntimeError) as exc:
+        print(f"ecu run: no {args.controller} solver: {str(exc).splitlines()[0]}; run `ecu build {args.controller}` "
+              f"where the cache ({exc.filename if isinstance(exc, OSError) and exc.filename else 'HIL_CACHE_DIR'}) is writable",
+              file=sys.stderr)
+        return 2
     try:
         bus = open_bus(args.bus)
     except BusSpecError as exc:

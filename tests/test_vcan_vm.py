@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +39,8 @@ pytestmark = pytest.mark.vcan
 CHANNEL = "vcan0"
 N_FRAMES = 50
 RUN_TIMEOUT_S = 900  # whole run incl. boot; TCG on a busy 2-core host has taken >200 s
+TIME_DILATION = 8    # in the guest one 35 ms ECU cycle takes 280 ms of wall time
+SHORT_SCENARIO_S = 4.0
 
 # Sent from one process, received in another (both on socketcan vcan0).
 PEER_PY = r'''
@@ -105,6 +108,22 @@ def guest_steps() -> list[GuestStep]:
                   '[ $src -eq 0 ] && [ $rrc -eq 0 ]'),
         GuestStep("candump_stop", 'sleep 0.5; kill -INT "$(cat "$OUT/candump.pid")"; '
                                   'wait "$(cat "$OUT/candump.pid")"; wc -l < "$OUT/trace.log"'),
+        # the project on vcan0, recorded by can-utils into a trace of its own
+        GuestStep("hil_candump_start", 'candump -L "$CHANNEL" > "$OUT/hil_trace.log" 2> "$OUT/hil_candump.err" & '
+                                       'echo $! > "$OUT/hil_candump.pid"; sleep 1; kill -0 "$(cat "$OUT/hil_candump.pid")"'),
+        GuestStep("bus_check", '"$PY" -m tools.cli bus-check --bus "socketcan:$CHANNEL" --duration 2 --json '
+                               '> "$OUT/bus_check.json"; rc=$?; cat "$OUT/bus_check.json"; [ $rc -eq 0 ]'),
+        # ECU and plant as two processes on vcan0, real time stretched by TIME_DILATION (TCG is slow):
+        # function, not deadlines
+        GuestStep("ecu_plant",
+                  f'HIL_CACHE_DIR="$HIL_CACHE" "$PY" -m ecu.cli run --bus "socketcan:$CHANNEL" --controller planar '
+                  f'--time-dilation {TIME_DILATION} --summary "$OUT/ecu.json" > "$OUT/ecu.log" 2>&1 & epid=$!; '
+                  f'"$PY" -m plant.cli run --bus "socketcan:$CHANNEL" --scenario "$OUT/short.toml" '
+                  f'--time-dilation {TIME_DILATION} --wait-for-ecu 400 --summary "$OUT/plant.json" > "$OUT/plant.log" 2>&1; '
+                  'prc=$?; sleep 1; kill -TERM $epid; wait $epid; erc=$?; tail -c 600 "$OUT/plant.log"; '
+                  'echo "plant=$prc ecu=$erc"; [ $prc -eq 0 ] && [ $erc -eq 0 ]'),
+        GuestStep("hil_candump_stop", 'sleep 0.5; kill -INT "$(cat "$OUT/hil_candump.pid")"; '
+                                      'wait "$(cat "$OUT/hil_candump.pid")"; wc -l < "$OUT/hil_trace.log"'),
     ]
 
 
@@ -152,9 +171,16 @@ def vcan_run(tmp_path_factory) -> VcanRun:
     out = tmp_path_factory.mktemp("vcan_run")
     (out / "peer.py").write_text(PEER_PY)
     (out / "frames.json").write_text(json.dumps(expected_frames()))
+    from ecu import codegen
+    from plant.scenario import load_scenario
+    codegen.build("planar", progress=True)   # on the host: the guest only loads the cached library
+    text = Path(load_scenario("nominal").path).read_text()
+    (out / "short.toml").write_text(re.sub(r"(?m)^duration_s = .*$", f"duration_s = {SHORT_SCENARIO_S}", text))
+    os.environ["HIL_CACHE"] = str(codegen.cache_root())
     steps = guest_steps()
+    extra = {"env": {"HIL_CACHE": os.environ["HIL_CACHE"]}} if mode == "vm" else {}
     cp, results = run_steps(steps, out, in_vm=(mode == "vm"), channel=CHANNEL,
-                            timeout_s=RUN_TIMEOUT_S)
+                            timeout_s=RUN_TIMEOUT_S, **extra)
     run = VcanRun(mode, why, out, results, cp.returncode, cp.stdout or "", cp.stderr or "",
                   cp.duration_s)
     print(f"\nvcan run: {run.mode}, {run.duration_s:.1f} s; "
@@ -186,3 +212,30 @@ def test_candump_trace_has_the_frames(vcan_run):
     assert seen == expected_frames(), f"{len(seen)} frames in {trace}"
     ts = [m.timestamp for m in msgs]
     assert ts == sorted(ts) and ts[0] > 1e9  # absolute epoch times, in order
+
+
+def test_bus_check_over_socketcan_vcan0(vcan_run):
+    r = vcan_run.step("bus_check")
+    result = json.loads((vcan_run.out_dir / "bus_check.json").read_text())
+    assert r.rc == 0, r
+    assert result["bus"] == f"socketcan:{CHANNEL}"
+    assert result["sent"] == 400 and result["lost"] == 0 and result["rejected"] == 0
+
+
+def test_ecu_and_plant_on_vcan0_and_the_candump_trace_decodes(vcan_run):
+    r = vcan_run.step("ecu_plant")
+    assert r.rc == 0, r
+    assert vcan_run.step("hil_candump_stop").rc == 0
+    plant = json.loads((vcan_run.out_dir / "plant.json").read_text())
+    ecu = json.loads((vcan_run.out_dir / "ecu.json").read_text())
+    assert plant["error"] is None and plant["sim_time_s"] >= SHORT_SCENARIO_S - 0.01
+    cycles = SHORT_SCENARIO_S / 0.035
+    assert plant["gate"]["accepted"] >= 0.8 * cycles, plant["gate"]    # the commands reached the actuators
+    assert ecu["rejected_frames"] == 0 and ecu["snapshots"] > 0
+    assert any(mode == "ACTIVE" for _, mode in ecu["mode_changes"])
+    from tools.analyze import analyze
+    result = analyze(vcan_run.out_dir / "hil_trace.log")            # the trace candump -L wrote in the guest
+    assert result["bad_frames"] == 0
+    assert result["scenario"]["speed_set_mps"] == 25.0
+    assert result["cycles"] >= 0.8 * cycles
+    assert result["collision"] is False and result["dtc_m"] > 0.2    # it did change lane past the lead
