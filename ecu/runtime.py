@@ -39,6 +39,7 @@ GC_SLACK_S = 0.020               # young-generation collection only with this mu
 GC_EVERY_CYCLES = 20
 HISTORY = 1 << 17                # per-cycle records kept (ring): 76 min at 35 ms, fixed memory
 LOCKSTEP_IDLE_EXIT_S = 10.0      # lockstep: stop when the plant has been silent this long
+RSS_EVERY_CYCLES = 250           # resident-memory sample for the summary (memory must not grow)
 MODE = {name: i for i, name in enumerate(messages.ECU_MODES)}
 STATUS = {name: i for i, name in enumerate(messages.SOLVER_STATUS)}
 
@@ -251,7 +252,7 @@ class EcuRuntime:
     def _gc_in_slack(self, k: int, next_tick_s: float):
         if k % GC_EVERY_CYCLES == 0 and next_tick_s - time.monotonic() > GC_SLACK_S:
             gc.collect(0)
-        if k % 1000 == 0:
+        if k % RSS_EVERY_CYCLES == 0:
             self.rss.append(rt.rss_bytes())
 
     def run_realtime(self):

@@ -228,6 +228,12 @@ def main(args) -> int:
     except (ScenarioError, BusSpecError, FileNotFoundError) as exc:
         print(f"plant run: {exc}", file=sys.stderr)
         return 2
+    try:   # the scenario must fit the DBC (positions, duration) before anything runs
+        messages.scenario_frames(Packer(), scenario.bus_info(params), 0)
+    except ValueError as exc:
+        bus.shutdown()
+        print(f"plant run: scenario {scenario.name} does not fit the bus contract ({exc}); shorten or rescale it", file=sys.stderr)
+        return 2
     process = PlantProcess(bus, scenario, params, lockstep=args.lockstep, truth_path=args.truth,
                            wait_for_ecu_s=args.wait_for_ecu, silence_at_s=args.silence_at, silence_for_s=args.silence_for,
                            noise=args.noise, seed=args.seed, time_dilation=args.time_dilation)

@@ -39,6 +39,17 @@ def _commands(trace):
     return out, rx
 
 
+def test_plant_refuses_a_scenario_the_bus_cannot_carry(tmp_path):
+    import subprocess
+    import sys
+    scenario = _short_scenario(tmp_path, "too_long", duration_s=90.0)
+    r = subprocess.run([sys.executable, "-m", "plant.cli", "run", "--bus", "virtual", "--scenario", scenario, "--lockstep"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert "does not fit the bus contract" in r.stderr and "duration" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
 def test_lockstep_runs_are_deterministic_and_change_lane(tmp_path):
     scenario = _short_scenario(tmp_path, "short", duration_s=3.5)
     a = run_session("loopback", scenario, "planar", tmp_path / "a", lockstep=True)
@@ -68,3 +79,18 @@ def test_campaign_of_two_short_runs_end_to_end_and_resumable(tmp_path):
     assert (out / "report.md").read_text().count("fast_") >= 2
     again = campaign(controllers=("planar",), jobs=2, out_dir=out, scenarios=scenarios)
     assert again["ran_now"] == 0 and again["runs"] == 2          # finished runs are skipped
+
+
+def test_ecu_memory_does_not_grow_over_a_long_run(tmp_path):
+    # 40 s of driving (the longest the SCN_LEAD duration signal carries) = 1140 ECU cycles, in
+    # lockstep so it takes seconds; the ECU loop is the same as in real time, gc frozen after
+    # start-up and only young collections in the slack
+    scenario = _short_scenario(tmp_path, "long", duration_s=40.0)
+    run = run_session("loopback", scenario, "planar", tmp_path / "run", lockstep=True, record=False, truth=False)
+    ecu = run["ecu"]
+    assert ecu["cycles"] >= 1140
+    rss = ecu["rss_mb"]
+    assert len(rss) >= 5
+    # after the first samples (allocator pools warm up), resident memory stays flat: 0.5 MB over
+    # the last ~650 cycles; a leak of one plan copy per cycle (N x 5 doubles = 1.2 kB) would exceed it
+    assert rss[-1] - rss[2] < 0.5, rss
