@@ -14,8 +14,6 @@ synchronously (deterministic), deadlines are not judged.
 """
 
 import gc
-import json
-import signal
 import sys
 import time
 from dataclasses import dataclass, field
@@ -24,6 +22,7 @@ import numpy as np
 
 from dbc import messages
 from dbc.codec import Packer
+from dbc.process import emit_summary, stop_on_signals
 from dbc.limits import ECU_CYCLE_S, GATE_BRAKE_RELEASE_NMPS
 from dbc.reference import lane_change_reference
 from ecu import rt
@@ -303,7 +302,7 @@ class EcuRuntime:
         c, h = self.counters, self.history
         sent = h.valid("sent_s")
         periods = np.diff(sent) / self.time_dilation if len(sent) > 1 else np.array([])
-        solve = h.valid("solve_s")
+        solve = self.worker.solve_times_s[: min(self.worker.solves, len(self.worker.solve_times_s))]   # late ones too
         return {
             "controller": self.controller.name, "mode": "lockstep" if self.lockstep else "realtime",
             "cycles": c.cycles, "deadline_misses": c.deadline_misses, "overruns": c.overruns,
@@ -319,7 +318,7 @@ class EcuRuntime:
             "lateness_ms_p50": _pct(h.valid("lateness_s"), 50), "lateness_ms_p99": _pct(h.valid("lateness_s"), 99),
             "latency_ms_p50": _pct(h.valid("latency_s"), 50), "latency_ms_p99": _pct(h.valid("latency_s"), 99),
             "input_age_ms_p99": _pct(h.valid("input_age_s"), 99),
-            "solve_ms_p50": _pct(solve, 50), "solve_ms_p99": _pct(solve, 99),
+            "solves": self.worker.solves, "solve_ms_p50": _pct(solve, 50), "solve_ms_p99": _pct(solve, 99),
             "solve_ms_max": round(float(np.max(solve)) * 1e3, 4) if len(solve) else None,
             "mode_changes": c.mode_changes[:200], "final_mode": messages.ECU_MODES[self.mode],
             "rss_mb": [round(r / 2 ** 20, 2) for r in self.rss], "send_errors": self.send_errors,
@@ -352,20 +351,12 @@ def main(args) -> int:
                          send_deadline_s=args.send_deadline_ms / 1e3, max_cycles=args.cycles,
                          time_dilation=args.time_dilation)
 
-    def _stop(signum, frame):
-        runtime.stop_requested = True
-
-    signal.signal(signal.SIGTERM, _stop)
-    signal.signal(signal.SIGINT, _stop)
+    stop_on_signals(runtime)
     print(f"ecu: {args.controller} on {args.bus} ({'lockstep' if args.lockstep else 'real time, 35 ms'})",
           file=sys.stderr, flush=True)
     try:
         summary = runtime.run(rt_priority=args.rt_priority, cpus=args.cpu)
     finally:
         bus.shutdown()
-    text = json.dumps(summary)
-    if args.summary:
-        with open(args.summary, "w") as f:
-            f.write(text + "\n")
-    print(text, flush=True)
+    emit_summary(summary, args.summary)
     return 0

@@ -51,8 +51,11 @@ def plan_commands(plan_x: np.ndarray, has_brakes: bool) -> np.ndarray:
 
 
 class SolverWorker:
-    def __init__(self, controller, injection: Injection | None = None):
+    def __init__(self, controller, injection: Injection | None = None, history: int = 1 << 17):
         self.controller = controller
+        # wall time of every finished C solve, late ones included (fixed size: no growth)
+        self.solve_times_s = np.full(history, np.nan)
+        self.solves = 0
         self.injection = injection or Injection()
         self._cv = threading.Condition()
         self._job = None          # (job id, state, scenario, reset, issued_brake_nm)
@@ -110,6 +113,9 @@ class SolverWorker:
         elif result is not None and result.ok:
             plan = plan_commands(result.plan_x, ctrl.layout.has_brakes)
             ctrl.command(1)                    # the step that goes out now becomes the Tb_cal memory
+        if result is not None:
+            self.solve_times_s[self.solves % len(self.solve_times_s)] = result.solve_time_s
+            self.solves += 1
         injected_delay = inj._due(job, inj.delay_every, inj.delays_done) and inj.delay_s > 0
         if injected_delay:
             inj.delays_done += 1

@@ -7,8 +7,6 @@ per cycle; deterministic and as fast as the CPU allows. Same frames on the same 
 Commands pass the SafetyGate before they reach the actuators.
 """
 
-import json
-import signal
 import sys
 import threading
 import time
@@ -17,6 +15,7 @@ from collections import deque
 from dbc import messages
 from dbc.bus import open_bus
 from dbc.codec import Packer, Receiver
+from dbc.process import emit_summary, stop_on_signals
 from dbc.limits import ECU_CYCLE_S
 from plant.gate import SafetyGate
 
@@ -238,19 +237,11 @@ def main(args) -> int:
                            wait_for_ecu_s=args.wait_for_ecu, silence_at_s=args.silence_at, silence_for_s=args.silence_for,
                            noise=args.noise, seed=args.seed, time_dilation=args.time_dilation)
 
-    def _stop(signum, frame):
-        process.stop_requested = True
-
-    signal.signal(signal.SIGTERM, _stop)
-    signal.signal(signal.SIGINT, _stop)
+    stop_on_signals(process)
     print(f"plant: {scenario.name} on {args.bus} ({'lockstep' if args.lockstep else 'real time'})", file=sys.stderr, flush=True)
     try:
         summary = process.run()
     finally:
         bus.shutdown()
-    text = json.dumps(summary)
-    if args.summary:
-        with open(args.summary, "w") as f:
-            f.write(text + "\n")
-    print(text, flush=True)
+    emit_summary(summary, args.summary)
     return 1 if summary["error"] else 0

@@ -39,7 +39,10 @@ pytestmark = pytest.mark.vcan
 CHANNEL = "vcan0"
 N_FRAMES = 50
 RUN_TIMEOUT_S = 900  # whole run incl. boot; TCG on a busy 2-core host has taken >200 s
-TIME_DILATION = 8    # in the guest one 35 ms ECU cycle takes 280 ms of wall time
+TIME_DILATION = 10   # in the guest one 35 ms ECU cycle takes 350 ms of wall time
+# send deadline 30 ms of model time = 300 ms of wall time: a solve in the emulated guest takes
+# ~100x longer than natively (measured: more than 80 ms), function is what is tested here
+SEND_DEADLINE_MS = 30
 SHORT_SCENARIO_S = 4.0
 
 # Sent from one process, received in another (both on socketcan vcan0).
@@ -117,7 +120,8 @@ def guest_steps() -> list[GuestStep]:
         # function, not deadlines
         GuestStep("ecu_plant",
                   f'HIL_CACHE_DIR="$HIL_CACHE" "$PY" -m ecu.cli run --bus "socketcan:$CHANNEL" --controller planar '
-                  f'--time-dilation {TIME_DILATION} --summary "$OUT/ecu.json" > "$OUT/ecu.log" 2>&1 & epid=$!; '
+                  f'--time-dilation {TIME_DILATION} --send-deadline-ms {SEND_DEADLINE_MS} --summary "$OUT/ecu.json" '
+                  '> "$OUT/ecu.log" 2>&1 & epid=$!; '
                   f'"$PY" -m plant.cli run --bus "socketcan:$CHANNEL" --scenario "$OUT/short.toml" '
                   f'--time-dilation {TIME_DILATION} --wait-for-ecu 400 --summary "$OUT/plant.json" > "$OUT/plant.log" 2>&1; '
                   'prc=$?; sleep 1; kill -TERM $epid; wait $epid; erc=$?; tail -c 600 "$OUT/plant.log"; '
