@@ -107,7 +107,9 @@ def generate_c(controller: str, out_dir: Path, nf: bool | None = None) -> Path:
 
 
 def _blasfeo_mode(tun) -> str:
-    return str(tun.build.get("blasfeo", "auto"))
+    """controller.toml [build] blasfeo, overridden by $HIL_BLASFEO (e.g. 'wheel' inside an emulator,
+    where TCG runs the AVX2 kernels far slower than the generic ones)."""
+    return os.environ.get("HIL_BLASFEO") or str(tun.build.get("blasfeo", "auto"))
 
 
 def compile_c(c_file: Path, so_file: Path, tuned_blasfeo: Path | None = None) -> list:

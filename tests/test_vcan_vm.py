@@ -39,11 +39,11 @@ pytestmark = pytest.mark.vcan
 CHANNEL = "vcan0"
 N_FRAMES = 50
 RUN_TIMEOUT_S = 900  # whole run incl. boot; TCG on a busy 2-core host has taken >200 s
-TIME_DILATION = 10   # in the guest one 35 ms ECU cycle takes 350 ms of wall time
-# send deadline 30 ms of model time = 300 ms of wall time: a solve in the emulated guest takes
-# ~100x longer than natively (measured: more than 80 ms), function is what is tested here
+TIME_DILATION = 20   # in the guest one 35 ms ECU cycle takes 700 ms of wall time
+# send deadline 30 ms of model time = 600 ms of wall time: a solve in the emulated guest takes
+# several hundred times longer than natively; function is what is tested here, not deadlines
 SEND_DEADLINE_MS = 30
-SHORT_SCENARIO_S = 4.0
+SHORT_SCENARIO_S = 3.0
 
 # Sent from one process, received in another (both on socketcan vcan0).
 PEER_PY = r'''
@@ -119,7 +119,7 @@ def guest_steps() -> list[GuestStep]:
         # ECU and plant as two processes on vcan0, real time stretched by TIME_DILATION (TCG is slow):
         # function, not deadlines
         GuestStep("ecu_plant",
-                  f'HIL_CACHE_DIR="$HIL_CACHE" "$PY" -m ecu.cli run --bus "socketcan:$CHANNEL" --controller planar '
+                  f'HIL_BLASFEO=wheel HIL_CACHE_DIR="$HIL_CACHE" "$PY" -m ecu.cli run --bus "socketcan:$CHANNEL" --controller planar '
                   f'--time-dilation {TIME_DILATION} --send-deadline-ms {SEND_DEADLINE_MS} --summary "$OUT/ecu.json" '
                   '> "$OUT/ecu.log" 2>&1 & epid=$!; '
                   f'"$PY" -m plant.cli run --bus "socketcan:$CHANNEL" --scenario "$OUT/short.toml" '
@@ -177,7 +177,13 @@ def vcan_run(tmp_path_factory) -> VcanRun:
     (out / "frames.json").write_text(json.dumps(expected_frames()))
     from ecu import codegen
     from plant.scenario import load_scenario
-    codegen.build("planar", progress=True)   # on the host: the guest only loads the cached library
+    # on the host: the guest only loads the cached library. The generic BLASFEO: TCG emulates the
+    # Haswell build's AVX2/FMA kernels so slowly that a solve took 700 ms in the guest
+    os.environ["HIL_BLASFEO"] = "wheel"
+    try:
+        codegen.build("planar", progress=True)
+    finally:
+        del os.environ["HIL_BLASFEO"]
     text = Path(load_scenario("nominal").path).read_text()
     (out / "short.toml").write_text(re.sub(r"(?m)^duration_s = .*$", f"duration_s = {SHORT_SCENARIO_S}", text))
     os.environ["HIL_CACHE"] = str(codegen.cache_root())
@@ -243,3 +249,5 @@ def test_ecu_and_plant_on_vcan0_and_the_candump_trace_decodes(vcan_run):
     assert result["scenario"]["speed_set_mps"] == 25.0
     assert result["cycles"] >= 0.8 * cycles
     assert result["collision"] is False and result["dtc_m"] > 0.2    # it did change lane past the lead
+    print(f"\nvcan0 ECU+plant: {ecu['cycles']} cycles, solves {ecu['solves']} (p50 {ecu['solve_ms_p50']} ms in the guest), "
+          f"deadline misses {ecu['deadline_misses']}, DTC {result['dtc_m']:.3f} m", file=sys.stderr)

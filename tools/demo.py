@@ -12,11 +12,25 @@ REPORT_KEYS = ("cycles", "deadline_misses", "fallback_cycles", "period_ms_mean",
                "dtc_m", "collision", "overshoot_pct", "y_rms_m", "settling_s", "rise_s")
 
 
+def pick_bus() -> str:
+    """vcan0 if usable; else bring it up where this kernel and user can; else the loopback bus."""
+    from dbc.bus import socketcan_status
+    from tools.vcan import vcan_up
+    ok, reason = socketcan_status("vcan0")
+    if not ok:
+        ok, reason = vcan_up("vcan0")
+    chosen = "socketcan:vcan0" if ok else "loopback"
+    print(f"hil demo: bus {chosen} ({reason})", file=sys.stderr, flush=True)
+    return chosen
+
+
 def demo(bus="auto", scenario="nominal", controller="planar", out_dir="out/demo", lockstep=False) -> dict:
     from ecu import codegen
     from tools.analyze import analyze
     from tools.session import run_session
     out = Path(out_dir)
+    if bus == "auto":
+        bus = pick_bus()
     print(f"hil demo: building the {controller} solver if missing ...", file=sys.stderr, flush=True)
     codegen.build(controller, progress=True)
     print(f"hil demo: running {scenario} with {controller} (plant, ECU, recorder as processes) ...", file=sys.stderr, flush=True)
