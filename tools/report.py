@@ -319,6 +319,38 @@ def _claims(runs):
     return lines + [""]
 
 
+def _section_best_by_set(runs):
+    """Per set: does the integrated NMPC avoid the lead everywhere and have the best DTC of the
+    controllers in every run (the paper's headline), and by how much where it does not?"""
+    lines = ["## Per set: collisions and the best DTC", "",
+             "Best DTC: the integrated NMPC's DTC is the highest of the controllers run for that scenario. "
+             "Shortfall: the largest amount by which another controller's DTC exceeds the NMPC's.", ""]
+    cases = {}
+    for r in runs:
+        if _is_ok(r):
+            cases.setdefault((placement(r)["set"], scenario_name(r)), {})[controller_of(r)] = r
+    rows = []
+    for set_name in ("1", "2", "3", "4", "prebrake", "nominal", "other"):
+        group = {k: v for k, v in cases.items() if k[0] == set_name and "planar" in v}
+        if not group:
+            continue
+        collisions = {}
+        best, shortfalls = 0, []
+        for (_, name), by_ctrl in sorted(group.items()):
+            for ctrl, run in by_ctrl.items():
+                collisions[ctrl] = collisions.get(ctrl, 0) + bool(run.get("collision"))
+            ours = _value(by_ctrl["planar"], "dtc_m") or 0.0
+            top_ctrl, top = max(((c, _value(v, "dtc_m") or 0.0) for c, v in by_ctrl.items()), key=lambda cv: cv[1])
+            if top <= ours + 1e-12:
+                best += 1
+            else:
+                shortfalls.append(f"{name}: {top_ctrl} +{(top - ours) * 1000:.1f} mm")
+        rows.append([set_name, str(len(group)), ", ".join(f"{c} {n}" for c, n in sorted(collisions.items())),
+                     f"{best}/{len(group)}", "; ".join(shortfalls) or "–"])
+    lines += _table(["set", "runs", "collisions", "NMPC best DTC", "where not: shortfall"], rows)
+    return lines + [""]
+
+
 def _section_solve(runs, out_dir, notes):
     from tools import plots
     lines = ["## Solve time per run (cf. paper Fig. 11)", "",
@@ -448,6 +480,7 @@ def write_report(results: list, out_dir) -> Path:
     lines += _section_figure(runs, out_dir, 8, "1", "speed_kmh", paper.SET1_SPEEDS_KMH, "speed [km/h]", False, notes)
     lines += _section_figure(runs, out_dir, 9, "2", "mu", paper.SET2_MUS, "mu [–]", True, notes)
     lines += _claims(runs)
+    lines += _section_best_by_set(runs)
     lines += ["## Other paper statements (qualitative)", ""] + [f"- {q}" for q in paper.QUALITATIVE] + [""]
     lines += _section_solve(runs, out_dir, notes)
     lines += _section_runs(runs)
