@@ -69,7 +69,8 @@ class Counters:
 
 class History:
     """Fixed-size per-cycle records (no growth over a long run)."""
-    FIELDS = ("tick_s", "lateness_s", "latency_s", "input_age_s", "solve_s", "mode", "sent_s")
+    FIELDS = ("tick_s", "lateness_s", "latency_s", "input_age_s", "solve_s", "mode", "sent_s",
+              "to_worker_s", "worker_s", "to_send_s")
 
     def __init__(self, size: int = HISTORY):
         self.size = size
@@ -245,7 +246,11 @@ class EcuRuntime:
         self.history.add(tick_s=tick_s, lateness_s=lateness_s, latency_s=latency if command is not None else np.nan,
                          input_age_s=input_age if fresh else np.nan,
                          solve_s=outcome.result.solve_time_s if outcome is not None and outcome.result is not None else np.nan,
-                         mode=self.mode, sent_s=sent_s)
+                         mode=self.mode, sent_s=sent_s,
+                         # where the latency goes: tick -> worker start, worker (Python + C), outcome -> frames sent
+                         to_worker_s=outcome.started_s - tick_s if outcome is not None and not self.lockstep else np.nan,
+                         worker_s=outcome.finished_s - outcome.started_s if outcome is not None else np.nan,
+                         to_send_s=sent_s - outcome.finished_s if outcome is not None and not self.lockstep else np.nan)
 
     # --- loops --------------------------------------------------------------------------------
     def _gc_in_slack(self, k: int, next_tick_s: float):
@@ -318,6 +323,8 @@ class EcuRuntime:
             "lateness_ms_p50": _pct(h.valid("lateness_s"), 50), "lateness_ms_p99": _pct(h.valid("lateness_s"), 99),
             "latency_ms_p50": _pct(h.valid("latency_s"), 50), "latency_ms_p99": _pct(h.valid("latency_s"), 99),
             "input_age_ms_p99": _pct(h.valid("input_age_s"), 99),
+            "latency_parts_ms_p50": {part: _pct(h.valid(part + "_s"), 50) for part in ("to_worker", "worker", "to_send")},
+            "latency_parts_ms_p99": {part: _pct(h.valid(part + "_s"), 99) for part in ("to_worker", "worker", "to_send")},
             "solves": self.worker.solves, "solve_ms_p50": _pct(solve, 50), "solve_ms_p99": _pct(solve, 99),
             "solve_ms_max": round(float(np.max(solve)) * 1e3, 4) if len(solve) else None,
             "mode_changes": c.mode_changes[:200], "final_mode": messages.ECU_MODES[self.mode],

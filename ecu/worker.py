@@ -38,6 +38,8 @@ class Outcome:
     error: str | None
     injected_failure: bool
     injected_delay: bool
+    started_s: float = 0.0    # monotonic: the worker picked the job up
+    finished_s: float = 0.0   # monotonic: the outcome (plan included) was ready
 
 
 def plan_commands(plan_x: np.ndarray, has_brakes: bool) -> np.ndarray:
@@ -96,6 +98,7 @@ class SolverWorker:
         self._thread.join(1.0)
 
     def _solve(self, job, state, scenario, reset, issued_brake_nm) -> Outcome:
+        started = time.monotonic()
         ctrl, inj = self.controller, self.injection
         if reset:
             ctrl.reset()
@@ -120,7 +123,7 @@ class SolverWorker:
         if injected_delay:
             inj.delays_done += 1
             time.sleep(inj.delay_s)
-        return Outcome(job, result, plan, error, injected_failure, injected_delay)
+        return Outcome(job, result, plan, error, injected_failure, injected_delay, started, time.monotonic())
 
     def _run(self):
         while True:
