@@ -28,6 +28,8 @@ def is_listening(port: int, timeout_s: float = 0.2) -> bool:
 def serve(port: int = DEFAULT_PORT, idle_exit_s: float | None = 5.0, channel: str = "hil") -> int:
     from can_remote.server import RemoteServer
 
+    from dbc.process import RT_PRIORITY_BUS, set_fifo
+    sched = set_fifo(RT_PRIORITY_BUS)
     logging.getLogger("can_remote").setLevel(logging.WARNING)
     logging.getLogger("can").setLevel(logging.WARNING)
     try:
@@ -37,7 +39,7 @@ def serve(port: int = DEFAULT_PORT, idle_exit_s: float | None = 5.0, channel: st
         return 1
     thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2}, daemon=True)
     thread.start()
-    print(f"loopback bus ready on ws://{HOST}:{port}/", flush=True)
+    print(f"loopback bus ready on ws://{HOST}:{port}/ ({sched})", flush=True)
     idle_since = time.monotonic()
     seen_client = False
     try:

@@ -4,6 +4,8 @@ import argparse
 import json
 import sys
 
+from dbc.process import RT_PRIORITY_ECU
+
 DESCRIPTION = """Integrated NMPC ECU (steering + four-wheel differential braking), 35 ms cycle.
 
   run    the ECU process on a bus: receive checks, scheduler, solver, fallback, counters
@@ -24,9 +26,11 @@ def build_parser():
     p.add_argument("--summary", default=None, metavar="FILE", help="also write the stop summary JSON here")
     p.add_argument("--cycles", type=int, default=None, help="stop after this many cycles (default: until SIGINT/SIGTERM)")
     p.add_argument("--send-deadline-ms", type=float, default=10.0, help="new solution due this long after the tick")
+    p.add_argument("--send-slot-ms", type=float, default=2.5,
+                   help="a solution ready earlier is sent at tick + this (fixed output instant); 0: at once")
     p.add_argument("--time-dilation", type=float, default=1.0, metavar="F",
                    help="stretch the cycle to F x 35 ms of wall time (emulated machines); the plant needs the same F")
-    p.add_argument("--rt-priority", type=int, default=50, help="SCHED_FIFO priority where permitted (0: do not ask)")
+    p.add_argument("--rt-priority", type=int, default=RT_PRIORITY_ECU, help="SCHED_FIFO priority where permitted (0: do not ask)")
     p.add_argument("--cpu", type=int, action="append", default=None, help="pin to this CPU (repeatable)")
     g = p.add_argument_group("fault injection (test hooks on the real path)")
     g.add_argument("--inject-delay-ms", type=float, default=0.0, help="add this delay after the solve")

@@ -11,19 +11,17 @@ import gc
 import os
 import sys
 
+from dbc.process import RT_PRIORITY_ECU, set_fifo
+
 SWITCH_INTERVAL_S = 0.0005   # GIL hand-over bound: the scheduler thread gets the GIL within 0.5 ms
 
 
-def apply(priority: int | None = 50, cpus: list[int] | None = None) -> dict:
+def apply(priority: int | None = RT_PRIORITY_ECU, cpus: list[int] | None = None) -> dict:
     notes = {}
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     notes["gil_switch_interval_s"] = SWITCH_INTERVAL_S
     if priority:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-            notes["sched"] = f"SCHED_FIFO priority {priority}"
-        except (AttributeError, PermissionError, OSError) as exc:
-            notes["sched"] = f"SCHED_OTHER (SCHED_FIFO not permitted: {getattr(exc, 'strerror', None) or exc})"
+        notes["sched"] = set_fifo(priority)
     else:
         notes["sched"] = "SCHED_OTHER (real-time priority not requested)"
     if cpus:

@@ -14,6 +14,7 @@ synchronously (deterministic), deadlines are not judged.
 """
 
 import gc
+import threading
 import sys
 import time
 from dataclasses import dataclass, field
@@ -22,15 +23,16 @@ import numpy as np
 
 from dbc import messages
 from dbc.codec import Packer
-from dbc.process import emit_summary, stop_on_signals
+from dbc.process import RT_PRIORITY_ECU, emit_summary, stop_on_signals
 from dbc.limits import ECU_CYCLE_S, GATE_BRAKE_RELEASE_NMPS
 from dbc.reference import lane_change_reference
 from ecu import rt
 from ecu.inputs import InputMonitor
-from ecu.scheduler import CycleClock
+from ecu.scheduler import CycleClock, sleep_until
 from ecu.worker import Injection, SolverWorker
 
 SEND_DEADLINE_S = 0.010          # a new solution must be ready 10 ms after the tick, else fallback
+SEND_SLOT_S = 0.0025             # commands ready earlier leave at tick + 2.5 ms (a fixed output instant)
 STATE_STALE_S = 0.030            # 3 periods of the 10 ms state frames: FAULT by the 2nd cycle after they stop
 LATE_START_S = 0.001             # a wake-up later than this after the tick is an overrun
 FAULT_BRAKE_RELEASE_NMPS = GATE_BRAKE_RELEASE_NMPS
@@ -93,7 +95,7 @@ def _pct(values, q):
 
 
 class EcuRuntime:
-    def __init__(self, bus, controller, lockstep=False, injection=None, send_deadline_s=SEND_DEADLINE_S,
+    def __init__(self, bus, controller, lockstep=False, injection=None, send_deadline_s=SEND_DEADLINE_S, send_slot_s=SEND_SLOT_S,
                  stale_s=STATE_STALE_S, max_cycles=None, time_dilation=1.0):
         self.bus = bus
         self.controller = controller
@@ -101,11 +103,15 @@ class EcuRuntime:
         self.time_dilation = time_dilation      # wall s per model s (emulated guests); scales every wall-clock bound
         self.period_s = ECU_CYCLE_S * time_dilation
         self.send_deadline_s = send_deadline_s * time_dilation
+        self.send_slot_s = min(send_slot_s, send_deadline_s) * time_dilation
         self.stale_s = stale_s * time_dilation
         self.late_start_s = LATE_START_S * time_dilation
         self.max_cycles = max_cycles
         self.inputs = InputMonitor(bus)
-        self.worker = SolverWorker(controller, injection or Injection())
+        self.worker = SolverWorker(controller, injection or Injection(), deliver=self._deliver)
+        self._send_lock = threading.RLock()  # the worker and the scheduler both send frames
+        self._open_cycle = None              # the cycle whose command the worker may still send
+        self._delivered = None               # the last outcome the worker sent itself
         self.packer = Packer()
         self.counters = Counters()
         self.history = History()
@@ -130,11 +136,29 @@ class EcuRuntime:
             self.mode = mode
 
     def _send(self, frames):
-        for frame in frames:
-            try:
-                self.bus.send(frame)
-            except Exception:
-                self.send_errors += 1
+        with self._send_lock:
+            for frame in frames:
+                try:
+                    self.bus.send(frame)
+                except Exception:
+                    self.send_errors += 1
+
+    def _send_command(self, k: int, angle: float, brake) -> float:
+        self._send(messages.command_frames(self.packer, messages.Command(k, angle, tuple(float(b) for b in brake))))
+        return time.monotonic()
+
+    def _deliver(self, outcome) -> None:
+        """Worker thread: a feasible plan for the cycle still open goes to the bus right away
+        (no wake-up of the scheduler in between); once the scheduler has closed the cycle at its
+        send deadline, the result is only kept as warm start and the fallback has gone out."""
+        if outcome.plan is None:
+            return
+        with self._send_lock:
+            if self._open_cycle != outcome.job:
+                return
+            self._open_cycle = None
+            outcome.sent_s = self._send_command(outcome.job, float(outcome.plan[0, 0]), outcome.plan[0, 1:])
+            self._delivered = outcome
 
     def _fallback_command(self, k: int):
         if self.plan is None:
@@ -207,7 +231,20 @@ class EcuRuntime:
             if self.lockstep:
                 outcome = self.worker.solve_now(k, state, scenario, reset, issued)
             elif self.worker.post(k, state, scenario, reset, issued):
-                outcome = self.worker.wait(k, tick_s + self.send_deadline_s)
+                # a result ready before the send slot waits for it: commands leave at tick + slot,
+                # so solve-time jitter does not reach the command rhythm
+                outcome = self.worker.wait(k, tick_s + self.send_slot_s)
+                if outcome is None:
+                    # past the slot: the worker sends the moment it is done, until the deadline
+                    with self._send_lock:
+                        self._open_cycle = k
+                    outcome = self.worker.wait(k, tick_s + self.send_deadline_s)
+                    with self._send_lock:
+                        self._open_cycle = None   # the send deadline: from now on only the fallback
+                        if outcome is None and self._delivered is not None and self._delivered.job == k:
+                            outcome = self._delivered  # sent by the worker just as the deadline came
+                else:
+                    sleep_until(tick_s + self.send_slot_s)
             if outcome is None:
                 c.deadline_misses += 1
                 c.consecutive_misses += 1
@@ -237,8 +274,7 @@ class EcuRuntime:
         latency = 0.0
         if command is not None:
             angle, brake = command
-            self._send(messages.command_frames(self.packer, messages.Command(k, angle, tuple(float(b) for b in brake))))
-            sent_s = time.monotonic()
+            sent_s = outcome.sent_s if outcome is not None and outcome.sent_s is not None else self._send_command(k, angle, brake)
             latency = sent_s - tick_s if not self.lockstep else 0.0
             self.sent_angle, self.sent_brake = angle, np.asarray(brake, float)
         self.last_outcome = outcome
@@ -288,7 +324,7 @@ class EcuRuntime:
             k += 1
             self._gc_in_slack(k, float("inf"))
 
-    def run(self, rt_priority=50, cpus=None) -> dict:
+    def run(self, rt_priority=RT_PRIORITY_ECU, cpus=None) -> dict:
         self.inputs.start()
         self.rt_notes = rt.apply(rt_priority if not self.lockstep else None, cpus)
         rt.freeze_gc()
@@ -355,7 +391,8 @@ def main(args) -> int:
     injection = Injection(delay_s=args.inject_delay_ms / 1e3, delay_every=args.inject_delay_every,
                           fail_every=args.inject_failure_every, start=args.inject_start, count=args.inject_count)
     runtime = EcuRuntime(bus, controller, lockstep=args.lockstep, injection=injection,
-                         send_deadline_s=args.send_deadline_ms / 1e3, max_cycles=args.cycles,
+                         send_deadline_s=args.send_deadline_ms / 1e3, send_slot_s=args.send_slot_ms / 1e3,
+                         max_cycles=args.cycles,
                          time_dilation=args.time_dilation)
 
     stop_on_signals(runtime)

@@ -25,6 +25,15 @@ class Tick:
         return self.woke_s - self.tick_s
 
 
+def sleep_until(target_s: float, spin_s: float = SPIN_S, clock=time.monotonic) -> None:
+    """Sleep, then spin the last `spin_s`, until the monotonic time `target_s`."""
+    remaining = target_s - clock()
+    if remaining > spin_s:
+        time.sleep(remaining - spin_s)
+    while clock() < target_s:
+        pass
+
+
 class CycleClock:
     def __init__(self, period_s: float, spin_s: float = SPIN_S, clock=time.monotonic):
         self.period_s = period_s
@@ -48,11 +57,7 @@ class CycleClock:
             skipped = k_now - self.k
             self.k = k_now
             target = self.t0 + self.k * self.period_s
-        remaining = target - now
-        if remaining > self.spin_s:
-            time.sleep(remaining - self.spin_s)
-        while clock() < target:
-            pass
+        sleep_until(target, self.spin_s, clock)
         tick = Tick(self.k, target, clock(), skipped)
         self.k += 1
         return tick

@@ -40,6 +40,7 @@ class Outcome:
     injected_delay: bool
     started_s: float = 0.0    # monotonic: the worker picked the job up
     finished_s: float = 0.0   # monotonic: the outcome (plan included) was ready
+    sent_s: float | None = None   # monotonic: its command frames were handed to the bus by the worker
 
 
 def plan_commands(plan_x: np.ndarray, has_brakes: bool) -> np.ndarray:
@@ -53,8 +54,11 @@ def plan_commands(plan_x: np.ndarray, has_brakes: bool) -> np.ndarray:
 
 
 class SolverWorker:
-    def __init__(self, controller, injection: Injection | None = None, history: int = 1 << 17):
+    def __init__(self, controller, injection: Injection | None = None, history: int = 1 << 17, deliver=None):
         self.controller = controller
+        # called in the worker thread with each outcome before the scheduler sees it: lets the
+        # runtime hand a feasible command to the bus at once, without a thread hand-over
+        self.deliver = deliver
         # wall time of every finished C solve, late ones included (fixed size: no growth)
         self.solve_times_s = np.full(history, np.nan)
         self.solves = 0
@@ -135,6 +139,8 @@ class SolverWorker:
                 job = self._job
                 self._job = None
             outcome = self._solve(*job)
+            if self.deliver is not None:
+                self.deliver(outcome)
             with self._cv:
                 self._outcome = outcome
                 self.busy = False

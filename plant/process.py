@@ -15,7 +15,7 @@ from collections import deque
 from dbc import messages
 from dbc.bus import open_bus
 from dbc.codec import Packer, Receiver
-from dbc.process import emit_summary, stop_on_signals
+from dbc.process import RT_PRIORITY_PLANT, emit_summary, set_fifo, stop_on_signals
 from dbc.limits import ECU_CYCLE_S
 from plant.gate import SafetyGate
 
@@ -56,6 +56,7 @@ class PlantProcess:
         self.overruns = 0
         self.max_lateness_s = 0.0
         self.send_errors = 0
+        self.sched = "SCHED_OTHER (lockstep: not real time)"
 
     # --- bus side ---------------------------------------------------------------------------
     def _rx_loop(self):
@@ -115,6 +116,7 @@ class PlantProcess:
             self.truth.append(self.sim)
 
     def run_realtime(self):
+        self.sched = set_fifo(RT_PRIORITY_PLANT)
         # hold the car at its initial state (published, not integrated) until the ECU is up
         deadline = time.monotonic() + self.wait_for_ecu_s
         waited = 0
@@ -213,7 +215,7 @@ class PlantProcess:
                 "realtime_factor": round(self.sim.time_s / wall, 2) if wall > 0 else None,
                 "overruns": self.overruns, "max_lateness_ms": round(self.max_lateness_s * 1e3, 3),
                 "samples_published": self.samples, "frames_sent": self.frames_sent, "send_errors": self.send_errors,
-                "gate": self.gate.stats(), "rx": self.receiver.stats(), "error": error}
+                "gate": self.gate.stats(), "rx": self.receiver.stats(), "sched": self.sched, "error": error}
 
 
 def main(args) -> int:
