@@ -20,13 +20,25 @@ shipping an unpatched solver (tests/ecu/test_codegen_patch.py checks this).
 4. Optional "nf" (perf-probe step 8): the same cap also as the first statement of the
    SQP loop, which skips the re-linearisation after the last step (it only feeds the
    convergence test). f and g outputs are then those of the last linearisation point.
+5. Persistent HPIPM memory: casadi_hpipm_solve mallocs its five HPIPM blocks (dims, QP,
+   solution, IPM arguments, IPM workspace; ~0.3 MB), creates (zero-fills) the HPIPM
+   structures in them and frees them again on every QP. Above glibc's mmap threshold
+   that is an mmap/munmap pair and a page fault on every page the IPM touches, each
+   solve (15 % of a planar solve was kernel time in perf, 4 % more hpipm_zero_memset).
+   The blocks are now file-scope buffers that grow once and are kept, and the structures
+   (file-scope too) are created once: their sizes depend only on the fixed dimensions,
+   d_ocp_qp_set_all rewrites all QP data each call, the IPM arguments are still copied
+   in each call, and with warm_start 0 the IPM initialises its iterates itself (acados
+   reuses HPIPM workspaces the same way). One memory slot per library
+   (CASADI_MAX_NUM_THREADS 1; a second controller in one process loads a private copy
+   of the .so), so file-scope state is safe. Results are bit-identical.
 """
 
 from __future__ import annotations
 
 import re
 
-PATCH_VERSION = "hil-1"
+PATCH_VERSION = "hil-2"
 
 _MU0 = re.compile(r"^(?P<ind>[ \t]*)p\.hpipm_options\.mu0 = [^;]*;[ \t]*$", re.M)
 _MODE = re.compile(r"^[ \t]*p\.hpipm_options\.mode = (?P<mode>\d+);[ \t]*$", re.M)
@@ -34,6 +46,16 @@ _HPIPM_SOLVE = "  casadi_hpipm_solve(&d, arg, res, iw, w);\n"
 _LOOP = "  /* MAIN OPTIMIZATION LOOP */\n  while (1) {\n"
 _COUNTER = "    /* Increase counter */\n    iter_count++;\n"
 _MAXITER = re.compile(r"^    if \(iter_count >= (?P<n>\d+)\) break;\n", re.M)
+_HPIPM_FN = ("int casadi_hpipm_solve(struct casadi_hpipm_data* d, const double** arg, double** res, "
+             "casadi_int* iw, double* w) {\n")
+_HPIPM_MALLOC = re.compile(r"^(?P<ind>[ \t]*)void \*(?P<name>\w+_mem) = malloc\((?P<size>\w+_size)\);[ \t]*$", re.M)
+_HPIPM_FREE = re.compile(r"^[ \t]*free\((?P<name>\w+_mem)\);[ \t]*\n", re.M)
+_HPIPM_STRUCT = re.compile(r"^(?P<ind>[ \t]*)struct (?P<name>d_ocp_qp\w*) (?P<var>\w+);[ \t]*$", re.M)
+_HPIPM_CREATES = ("d_ocp_qp_dim_create", "d_ocp_qp_dim_set_all", "d_ocp_qp_create", "d_ocp_qp_sol_create",
+                  "d_ocp_qp_ipm_arg_create", "d_ocp_qp_ipm_ws_create")
+_HPIPM_CREATE = re.compile(r"^(?P<ind>[ \t]*)(?P<call>(?P<name>" + "|".join(_HPIPM_CREATES) + r")\([^;]*\);)", re.M)
+_HPIPM_BLOCKS = ("dim_mem", "qp_mem", "qp_sol_mem", "ipm_arg_mem", "ipm_mem")
+_HPIPM_TYPES = ("d_ocp_qp_dim", "d_ocp_qp", "d_ocp_qp_sol", "d_ocp_qp_ipm_arg", "d_ocp_qp_ipm_ws")
 ARG_DEFAULT_CALL = "d_ocp_qp_ipm_arg_set_default((enum hpipm_mode) {mode}, &p.hpipm_options);"
 
 
@@ -92,5 +114,41 @@ def patch_stats_and_iterations(src: str, nf: bool) -> str:
     return head + src + tail
 
 
+def patch_hpipm_persistent_memory(src: str) -> str:
+    """casadi_hpipm_solve: keep HPIPM's five memory blocks and structures between calls (patch 5)."""
+    start = _one(_HPIPM_FN, src, "HPIPM memory")
+    end = src.find("\n}\n", start)
+    if end < 0:
+        raise PatchError("HPIPM memory: end of casadi_hpipm_solve not found")
+    body = src[start:end]
+    found = {k: [m.group("name") for m in rx.finditer(body)] for k, rx in
+             (("malloc", _HPIPM_MALLOC), ("free", _HPIPM_FREE), ("struct", _HPIPM_STRUCT),
+              ("create", _HPIPM_CREATE))}
+    want = {"malloc": _HPIPM_BLOCKS, "free": _HPIPM_BLOCKS, "struct": _HPIPM_TYPES, "create": _HPIPM_CREATES}
+    for k in want:
+        if sorted(found[k]) != sorted(want[k]):
+            raise PatchError(f"HPIPM memory: expected one {k} each of {want[k]} in casadi_hpipm_solve, "
+                             f"found {found[k]}")
+    body = _HPIPM_MALLOC.sub(lambda m: f"{m.group('ind')}void *{m.group('name')} = hil_hpipm_buf("
+                             f"{_HPIPM_BLOCKS.index(m.group('name'))}, {m.group('size')});", body)
+    body = _HPIPM_FREE.sub("", body)
+    body = _HPIPM_STRUCT.sub(lambda m: f"{m.group('ind')}static struct {m.group('name')} {m.group('var')};", body)
+
+    def create_once(m):
+        last = m.group("name") == "d_ocp_qp_ipm_ws_create"      # the last one: all created
+        return (f"{m.group('ind')}if (!hil_hpipm_ready) {m.group('call')}"
+                + (f"\n{m.group('ind')}hil_hpipm_ready = 1;" if last else ""))
+    body = _HPIPM_CREATE.sub(create_once, body)
+    n = len(_HPIPM_BLOCKS)
+    helper = ("/* hil: persistent HPIPM memory and structures (ecu/codegen_patch.py, patch 5) */\n"
+              "static int hil_hpipm_ready = 0;\n"
+              "static void* hil_hpipm_buf(int slot, int size) {\n"
+              f"  static void* buf[{n}];\n  static int cap[{n}];\n"
+              "  if (size > cap[slot]) {\n    free(buf[slot]);\n    buf[slot] = malloc(size);\n"
+              "    cap[slot] = buf[slot] ? size : 0;\n    hil_hpipm_ready = 0;  /* new memory: create again */\n"
+              "  }\n  return buf[slot];\n}\n")
+    return src[:start] + helper + body + src[end:]
+
+
 def apply_all(src: str, nf: bool = True) -> str:
-    return patch_stats_and_iterations(patch_hpipm_arg_defaults(src), nf=nf)
+    return patch_stats_and_iterations(patch_hpipm_persistent_memory(patch_hpipm_arg_defaults(src)), nf=nf)

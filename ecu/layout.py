@@ -41,7 +41,9 @@ BICYCLE_CONTROLS = ("d_delta",)
 PLANAR_SLACKS = ("s_soft",)
 BICYCLE_SLACKS = ("s_soft",)
 # soft path rows per stage, and which slack relaxes each
-PLANAR_PATH = (("beta", 0), ("beta_rate", 0), ("gg", 0),
+# No g-g row (12) for planar: with one mu for all wheels the four Kamm circles (17)
+# imply it (see ecu/ocp.py); the bicycles have no Kamm circles and keep it.
+PLANAR_PATH = (("beta", 0), ("beta_rate", 0),
                ("kamm_fl", 0), ("kamm_fr", 0), ("kamm_rl", 0), ("kamm_rr", 0), ("ibd", 0))
 BICYCLE_PATH = (("beta", 0), ("beta_rate", 0), ("gg", 0))
 # Brake torques inside the OCP are in kN m (rates kN m/s): keeps the IPM's primal and

@@ -12,12 +12,25 @@ Constraints (paper (7)-(18)):
   soft (one slack s_k >= 0 per stage k = 1..N-1 relaxing all rows of that stage, cost
     l1*s + l2*s^2; rows normalised so 1.0 = 100 % of the limit):
     sideslip beta = vy/vx (8) and its rate (9), as (beta/beta_max)^2 <= 1 + s;
-    g-g diagram (12);
-    the four Kamm circles (17) with the load transfer (22)-(23);
+    g-g diagram (12), bicycles only (see below);
+    the four Kamm circles (17) with the load transfer (22)-(23), planar only;
     ideal brake distribution (18), multiplied by the parameter ibd_on (1 only in
     straight-line pre-braking, so the row reads 0 <= s otherwise).
   These depend on the state the vehicle is already in (a measured beta, a friction
   demand the tyres cannot meet any more), so hard versions could make the QP infeasible.
+
+The planar OCP has no g-g row: the Kamm circles imply it. All four wheels share the one
+mu, the normal loads (22)-(23) sum to m g (the load transfers cancel), and m a is the
+vector sum of the four wheel forces (rotated into the body frame, which keeps their
+length), so |F_i| <= mu F_z,i on every wheel (F_z,i >= 0: no wheel lift) gives
+m |a| <= sum |F_i| <= mu sum F_z,i = mu m g, which is (12). (With a slack s > 0 the rows
+are relaxed by different amounts; the Kamm rows are the binding ones.)
+tests/ecu/test_ocp_rows.py checks both facts on the model. The bicycles have no per-wheel
+forces, so no Kamm circles, and keep the g-g row.
+
+Solve time: dropping the g-g row (8 -> 7 rows per stage) took ~5 % off the planar p50,
+the KPIs the same to 3 digits; the measurements are in the tuning log at the end of
+ecu/config/controller.toml.
 """
 
 from __future__ import annotations
@@ -45,27 +58,26 @@ def _rk4(f, x, u, p, h, substeps):
 
 
 def _path_rows(lay: L.Layout, aux, x, u, p, veh: Vehicle):
+    """The soft path rows of lay.path, in its order, each already minus its slack."""
     vx, vy = x[0], x[1]
-    s = [u[lay.nc + slack] for _row, slack in lay.path]
     mu = p[L.P_MU]
     beta = vy / vx
     beta_rate = (aux["vy_dot"] * vx - vy * aux["vx_dot"]) / vx ** 2
-    rows = [(beta / limits.SIDESLIP_MAX_RAD) ** 2 - 1 - s[0],
-            (beta_rate / limits.SIDESLIP_RATE_MAX_RADPS) ** 2 - 1 - s[1],
-            (aux["ax"] ** 2 + aux["ay"] ** 2) / (mu * G) ** 2 - 1 - s[2]]
+    rows = {"beta": (beta / limits.SIDESLIP_MAX_RAD) ** 2 - 1,
+            "beta_rate": (beta_rate / limits.SIDESLIP_RATE_MAX_RADPS) ** 2 - 1,
+            "gg": (aux["ax"] ** 2 + aux["ay"] ** 2) / (mu * G) ** 2 - 1}
     if lay.has_brakes:
-        for j in range(4):
+        for j, wheel in enumerate(("fl", "fr", "rl", "rr")):
             fz0 = aux["fz0"][j]
-            rows.append((aux["fx"][j] ** 2 + aux["fy"][j] ** 2) / (mu * fz0) ** 2
-                        - (aux["fz"][j] / fz0) ** 2 - s[3 + j])
+            rows["kamm_" + wheel] = ((aux["fx"][j] ** 2 + aux["fy"][j] ** 2) / (mu * fz0) ** 2
+                                     - (aux["fz"][j] / fz0) ** 2)
         # (18) rear/(front+eps) <= phi/(1-phi), phi = l_f/L + h a_x/(g L), cleared of the division
         phi = veh.lf_m / veh.wheelbase_m + veh.cg_height_m * aux["ax"] / (G * veh.wheelbase_m)
         ts = L.TORQUE_SCALE_NM / IBD_TORQUE_SCALE_NM
         front = ts * (x[7] + x[8]) + veh.ibd_epsilon_nm / IBD_TORQUE_SCALE_NM
         rear = ts * (x[9] + x[10])
-        rows.append(p[L.P_IBD] * (rear * (1 - phi) - phi * front) - s[7])
-    assert len(rows) == lay.npath
-    return rows
+        rows["ibd"] = p[L.P_IBD] * (rear * (1 - phi) - phi * front)
+    return [rows[name] - u[lay.nc + slack] for name, slack in lay.path]
 
 
 def _stage_residuals(lay: L.Layout, x, p, k, w: dict, scale=1.0, y_weight=None):
@@ -150,7 +162,7 @@ def sqp_rti_solver(name: str, veh: Vehicle | None = None, tun: Tuning | None = N
             "ng": [0] + [lay.npath] * (lay.N - 1) + [0], "error_on_fail": False,
             "hpipm": {"mode": s["hpipm_mode"], "iter_max": int(s["hpipm_iter_max"]),
                       "res_g_max": tol, "res_b_max": tol, "res_d_max": tol, "res_m_max": tol,
-                      "warm_start": 0},
+                      "warm_start": 0, **({"mu0": float(s["hpipm_mu0"])} if "hpipm_mu0" in s else {})},
         },
     }
     solver = ca.nlpsol(fname, "sqpmethod", {"x": nlp["w"], "p": nlp["p"], "f": nlp["f"], "g": nlp["g"]}, opts)

@@ -7,7 +7,7 @@ import re
 import pytest
 
 from ecu import codegen
-from ecu.codegen_patch import PatchError, apply_all, patch_hpipm_arg_defaults
+from ecu.codegen_patch import PatchError, apply_all, patch_hpipm_arg_defaults, patch_hpipm_persistent_memory
 
 FIX = re.compile(r"d_ocp_qp_ipm_arg_set_default\(\(enum hpipm_mode\) (\d+), &p\.hpipm_options\);\n"
                  r"\s*p\.hpipm_options\.mu0 = ")
@@ -49,3 +49,29 @@ def test_patch_is_idempotent():
     once = patch_hpipm_arg_defaults(src)
     assert "(enum hpipm_mode) 2" in once
     assert patch_hpipm_arg_defaults(once) == once
+
+
+def _hpipm_solve_body(src: str) -> str:
+    start = src.index("int casadi_hpipm_solve(")
+    return src[start: src.index("\n}\n", start)]
+
+
+def test_hpipm_memory_is_persistent_in_freshly_generated_c(tmp_path):
+    """Patch 5: no malloc/free of HPIPM memory per QP (mmap + page faults every solve)."""
+    pytest.importorskip("casadi")
+    src = codegen.generate_c("lin-bicycle", tmp_path).read_text()
+    body = _hpipm_solve_body(src)
+    assert "malloc(" not in body and "free(" not in body
+    assert body.count("hil_hpipm_buf(") == 5
+    assert src.count("static void* hil_hpipm_buf(int slot, int size)") == 1
+
+
+def test_hpipm_memory_patch_refuses_unknown_shape():
+    fn = ("int casadi_hpipm_solve(struct casadi_hpipm_data* d, const double** arg, double** res, "
+          "casadi_int* iw, double* w) {\n")
+    four = fn + "".join(f"    void *{m}_mem = malloc({m}_size);\n" for m in ("dim", "qp", "qp_sol", "ipm")) + \
+        "".join(f"    free({m}_mem);\n" for m in ("dim", "qp", "qp_sol", "ipm")) + "}\n"
+    with pytest.raises(PatchError, match="HPIPM memory"):
+        patch_hpipm_persistent_memory(four)
+    with pytest.raises(PatchError, match="HPIPM memory"):
+        patch_hpipm_persistent_memory("int main(void) {\n  return 0;\n}\n")
