@@ -30,6 +30,8 @@ def build_parser():
                    help="a solution ready earlier is sent at tick + this (fixed output instant); 0: at once")
     p.add_argument("--time-dilation", type=float, default=1.0, metavar="F",
                    help="stretch the cycle to F x 35 ms of wall time (emulated machines); the plant needs the same F")
+    p.add_argument("--prefetch-lead-ms", type=float, default=4.5,
+                   help="cache warm-up solve this long before each tick (0: off)")
     p.add_argument("--rt-priority", type=int, default=RT_PRIORITY_ECU, help="SCHED_FIFO priority where permitted (0: do not ask)")
     p.add_argument("--cpu", type=int, action="append", default=None, help="pin to this CPU (repeatable)")
     g = p.add_argument_group("fault injection (test hooks on the real path)")

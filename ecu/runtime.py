@@ -33,6 +33,7 @@ from ecu.worker import Injection, SolverWorker
 
 SEND_DEADLINE_S = 0.010          # a new solution must be ready 10 ms after the tick, else fallback
 SEND_SLOT_S = 0.0025             # commands ready earlier leave at tick + 2.5 ms (a fixed output instant)
+PREFETCH_LEAD_S = 0.0045         # cache warm-up solve this long before the tick (0: off); 3.5-4.5 ms measured best
 STATE_STALE_S = 0.030            # 3 periods of the 10 ms state frames: FAULT by the 2nd cycle after they stop
 LATE_START_S = 0.001             # a wake-up later than this after the tick is an overrun
 FAULT_BRAKE_RELEASE_NMPS = GATE_BRAKE_RELEASE_NMPS
@@ -96,6 +97,7 @@ def _pct(values, q):
 
 class EcuRuntime:
     def __init__(self, bus, controller, lockstep=False, injection=None, send_deadline_s=SEND_DEADLINE_S, send_slot_s=SEND_SLOT_S,
+                 prefetch_lead_s=PREFETCH_LEAD_S,
                  stale_s=STATE_STALE_S, max_cycles=None, time_dilation=1.0):
         self.bus = bus
         self.controller = controller
@@ -104,6 +106,7 @@ class EcuRuntime:
         self.period_s = ECU_CYCLE_S * time_dilation
         self.send_deadline_s = send_deadline_s * time_dilation
         self.send_slot_s = min(send_slot_s, send_deadline_s) * time_dilation
+        self.prefetch_lead_s = prefetch_lead_s * time_dilation
         self.stale_s = stale_s * time_dilation
         self.late_start_s = LATE_START_S * time_dilation
         self.max_cycles = max_cycles
@@ -299,6 +302,9 @@ class EcuRuntime:
         clock = CycleClock(self.period_s)
         clock.start()
         while not self.stop_requested and (self.max_cycles is None or self.counters.cycles < self.max_cycles):
+            if self.prefetch_lead_s > 0:
+                sleep_until(clock.t0 + clock.k * self.period_s - self.prefetch_lead_s)
+                self.worker.prefetch()
             tick = clock.wait_next()
             self.counters.skipped_slots += tick.skipped
             self.cycle(tick.k, tick.tick_s, tick.lateness_s)
@@ -325,6 +331,7 @@ class EcuRuntime:
             self._gc_in_slack(k, float("inf"))
 
     def run(self, rt_priority=RT_PRIORITY_ECU, cpus=None) -> dict:
+        self.warm_up_solve_ms = round(self.controller.warm_up() * 1e3, 3)   # before the first cycle
         self.inputs.start()
         self.rt_notes = rt.apply(rt_priority if not self.lockstep else None, cpus)
         rt.freeze_gc()
@@ -365,7 +372,7 @@ class EcuRuntime:
             "solve_ms_max": round(float(np.max(solve)) * 1e3, 4) if len(solve) else None,
             "mode_changes": c.mode_changes[:200], "final_mode": messages.ECU_MODES[self.mode],
             "rss_mb": [round(r / 2 ** 20, 2) for r in self.rss], "send_errors": self.send_errors,
-            "input_errors": self.errors, "rt": self.rt_notes,
+            "input_errors": self.errors, "rt": self.rt_notes, "warm_up_solve_ms": getattr(self, "warm_up_solve_ms", None),
             "wall_time_s": round(wall_s, 3), "cpu_time_s": round(cpu_s, 3),
         }
 
@@ -392,6 +399,7 @@ def main(args) -> int:
                           fail_every=args.inject_failure_every, start=args.inject_start, count=args.inject_count)
     runtime = EcuRuntime(bus, controller, lockstep=args.lockstep, injection=injection,
                          send_deadline_s=args.send_deadline_ms / 1e3, send_slot_s=args.send_slot_ms / 1e3,
+                         prefetch_lead_s=args.prefetch_lead_ms / 1e3,
                          max_cycles=args.cycles,
                          time_dilation=args.time_dilation)
 

@@ -67,6 +67,7 @@ class SolverWorker:
         self._job = None          # (job id, state, scenario, reset, issued_brake_nm)
         self._outcome = None
         self.busy = False
+        self._prefetch = False
         self._stop = False
         self._thread = threading.Thread(target=self._run, name="ecu-solver", daemon=True)
         self._thread.start()
@@ -80,6 +81,14 @@ class SolverWorker:
             self._outcome = None
             self._cv.notify_all()
             return True
+
+    def prefetch(self) -> None:
+        """Ask for a cache warm-up solve (ecu.controller.Controller.prefetch) while idle; a job
+        posted meanwhile runs right after it."""
+        with self._cv:
+            if not self.busy:
+                self._prefetch = True
+                self._cv.notify_all()
 
     def wait(self, job: int, deadline_s: float, clock=time.monotonic):
         """The outcome of `job` if it is ready by `deadline_s` (monotonic), else None."""
@@ -132,12 +141,16 @@ class SolverWorker:
     def _run(self):
         while True:
             with self._cv:
-                while self._job is None and not self._stop:
+                while self._job is None and not self._prefetch and not self._stop:
                     self._cv.wait()
                 if self._stop:
                     return
-                job = self._job
-                self._job = None
+                job, self._job = self._job, None
+                prefetch, self._prefetch = self._prefetch, False
+            if job is None:
+                if prefetch:
+                    self.controller.prefetch()
+                continue
             outcome = self._solve(*job)
             if self.deliver is not None:
                 self.deliver(outcome)

@@ -197,7 +197,7 @@ def run(controller_name: str, scenario: str = "nominal", json: bool = True, plan
     from ecu.controller import Controller
     sim, info, plant_kind = _load_plant(scenario, plant)
     ctrl = controller or Controller.load(controller_name, build_if_missing=True, progress=True)
-    ctrl.reset()
+    ctrl.warm_up()          # as the ECU does before its first cycle (ecu/runtime.py)
     n_steps = int(round(info.duration_s / limits.ECU_CYCLE_S))
     t_solve, iters, qp_iters, slack = [], [], [], []
     log = {k: [] for k in ("t", "x", "y", "psi", "vx", "delta", "delta_cmd", "tb_cmd", "tb", "ay", "vy")}
