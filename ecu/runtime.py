@@ -146,8 +146,11 @@ class EcuRuntime:
                 except Exception:
                     self.send_errors += 1
 
+    def _command_frames(self, k: int, angle: float, brake):
+        return messages.command_frames(self.packer, messages.Command(k, angle, tuple(float(b) for b in brake)))
+
     def _send_command(self, k: int, angle: float, brake) -> float:
-        self._send(messages.command_frames(self.packer, messages.Command(k, angle, tuple(float(b) for b in brake))))
+        self._send(self._command_frames(k, angle, brake))
         return time.monotonic()
 
     def _deliver(self, outcome) -> None:
@@ -246,8 +249,12 @@ class EcuRuntime:
                         self._open_cycle = None   # the send deadline: from now on only the fallback
                         if outcome is None and self._delivered is not None and self._delivered.job == k:
                             outcome = self._delivered  # sent by the worker just as the deadline came
-                else:
+                elif outcome.plan is not None:
+                    # frames packed now, handed to the bus at the slot: only the write is at the instant
+                    frames = self._command_frames(k, float(outcome.plan[0, 0]), outcome.plan[0, 1:])
                     sleep_until(tick_s + self.send_slot_s)
+                    self._send(frames)
+                    outcome.sent_s = time.monotonic()
             if outcome is None:
                 c.deadline_misses += 1
                 c.consecutive_misses += 1
