@@ -5,10 +5,13 @@ Bounds, for a loaded 2-core CI machine (the plant, the ECU, the recorder and the
 server share two cores with the test runner):
 - mean command period within 1 % of 35 ms: the schedule is absolute (t0 + k * 35 ms), so
   the mean over ~150 periods only moves with the first and last frame's jitter;
-- p99 |period - 35 ms| <= 5 ms: the loopback server's Python threads stamp the frames,
-  and a descheduled server thread delays a timestamp by a few ms on a busy box; the ECU's
-  own send times (its summary) are far tighter, and the figure on a quiet machine is a
-  benchmark (`hil demo --json`: period_ms_p99_dev);
+- p99 |period - 35 ms| <= 10 ms: a command leaves at tick + 2.5 ms or, when the solve is
+  later, the moment it is done; on this 2-core VM a solve after 35 ms of other work has
+  tails of 4-6 ms (cold caches, other tenants), and the loopback server's Python threads
+  stamp the frames with their own jitter. Measured here: 2.3-4.8 ms on an idle machine,
+  5.1-8.8 ms with a QEMU guest busy on the other core. The figure itself is a benchmark
+  (`hil demo --json`: period_ms_p99_dev), not this bound; a drifting or bursting scheduler
+  fails the 1 % mean and the gap bounds instead;
 - max gap <= 35 + 10 (send deadline) + 8 ms: a fallback command leaves at the send
   deadline instead of right after the solve, plus the same stamping noise.
 """
@@ -28,7 +31,7 @@ pytestmark = [pytest.mark.timing, pytest.mark.slow]
 
 WARMUP_S = 0.5
 PERIOD_MEAN_TOL = 0.01
-PERIOD_P99_DEV_S = 0.005
+PERIOD_P99_DEV_S = 0.010
 MAX_GAP_S = ECU_CYCLE_S + 0.010 + 0.008
 
 
