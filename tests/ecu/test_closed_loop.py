@@ -1,5 +1,4 @@
-"""Closed loop against the plant model (the real plant.vehicle when present, else the
-stand-in of tools/closed_loop.py): the nominal lane change clears the lead vehicle, the
+"""Closed loop against the plant model (plant.vehicle, in one process): the nominal lane change clears the lead vehicle, the
 integrated NMPC never fails a solve and beats both bicycle baselines on DTC."""
 
 import pytest
