@@ -29,6 +29,14 @@ def stop_on_signals(target) -> None:
     signal.signal(signal.SIGINT, _stop)
 
 
+def drop_realtime() -> None:
+    """Back to SCHED_OTHER, for the work after the real-time part (files, summaries)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, PermissionError, OSError):
+        pass
+
+
 def emit_summary(summary: dict, path: str | None = None) -> None:
     text = json.dumps(summary)
     if path:

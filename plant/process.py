@@ -15,7 +15,7 @@ from collections import deque
 from dbc import messages
 from dbc.bus import open_bus
 from dbc.codec import Packer, Receiver
-from dbc.process import RT_PRIORITY_PLANT, emit_summary, set_fifo, stop_on_signals
+from dbc.process import RT_PRIORITY_PLANT, drop_realtime, emit_summary, set_fifo, stop_on_signals
 from dbc.limits import ECU_CYCLE_S
 from plant.gate import SafetyGate
 
@@ -205,6 +205,7 @@ class PlantProcess:
             error = str(exc)
         finally:
             self.stop_requested = True
+            drop_realtime()          # the truth file is written after the real-time part, not at FIFO priority
             rx.join(1.0)
             if self.truth is not None:
                 self.truth.close()

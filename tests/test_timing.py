@@ -105,8 +105,9 @@ def test_injected_solver_delay_falls_back_on_rhythm_and_counts_each_miss(tmp_pat
     status = frames["ECU_STATUS"]
     fallback = [ts for ts, v in status if v["ecu_mode"] == messages.ECU_MODES.index("FALLBACK")]
     assert len(fallback) >= injected
-    active = [ts for ts, v in status if v["ecu_mode"] != messages.ECU_MODES.index("INIT")]
-    t = _command_times(frames, active[0] + WARMUP_S, active[-1] - 0.2)
+    # while the plant runs: ACTIVE and FALLBACK cycles (not INIT before it, not FAULT after it)
+    running = [ts for ts, v in status if v["ecu_mode"] in (messages.ECU_MODES.index("ACTIVE"), messages.ECU_MODES.index("FALLBACK"))]
+    t = _command_times(frames, running[0] + WARMUP_S, running[-1])
     periods = np.diff(t)
     assert abs(periods.mean() - ECU_CYCLE_S) <= PERIOD_MEAN_TOL * ECU_CYCLE_S
     assert periods.max() <= MAX_GAP_S, "a fallback command left late"
