@@ -186,6 +186,12 @@ class Controller:
         return json.loads((self.so_path.parent / "meta.json").read_text())
 
     # --- state ----------------------------------------------------------------------------
+    def note_issued(self, brake_torque_nm) -> None:
+        """The brake torques that actually went out last cycle (a fallback step or a FAULT ramp
+        included): they are the Tb_cal memory the next solve starts from."""
+        if self.layout.has_brakes:
+            self._issued_tb = np.clip(np.asarray(brake_torque_nm, float), 0.0, limits.BRAKE_TORQUE_MAX_NM)
+
     def prefetch(self) -> None:
         """Run the C solver once more on the previous cycle's problem (its buffers are still in
         place) and throw the result away: between two 35 ms ticks other processes evict the

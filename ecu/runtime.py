@@ -72,7 +72,7 @@ class Counters:
 
 class History:
     """Fixed-size per-cycle records (no growth over a long run)."""
-    FIELDS = ("tick_s", "lateness_s", "latency_s", "input_age_s", "solve_s", "mode", "sent_s",
+    FIELDS = ("tick_s", "lateness_s", "latency_s", "input_age_s", "mode", "sent_s",
               "to_worker_s", "worker_s", "to_send_s")
 
     def __init__(self, size: int = HISTORY):
@@ -291,7 +291,6 @@ class EcuRuntime:
         self._telemetry(k, solver_status, outcome, latency, input_age, lateness_s, scenario, state)
         self.history.add(tick_s=tick_s, lateness_s=lateness_s, latency_s=latency if command is not None else np.nan,
                          input_age_s=input_age if fresh else np.nan,
-                         solve_s=outcome.result.solve_time_s if outcome is not None and outcome.result is not None else np.nan,
                          mode=self.mode, sent_s=sent_s,
                          # where the latency goes: tick -> worker start, worker (Python + C), outcome -> frames sent
                          to_worker_s=outcome.started_s - tick_s if outcome is not None and not self.lockstep else np.nan,

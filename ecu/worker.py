@@ -115,7 +115,7 @@ class SolverWorker:
         ctrl, inj = self.controller, self.injection
         if reset:
             ctrl.reset()
-        if issued_brake_nm is not None and hasattr(ctrl, "note_issued"):
+        if issued_brake_nm is not None:
             ctrl.note_issued(issued_brake_nm)   # the Tb_cal memory is what actually went out (fallback steps too)
         try:
             result = ctrl.solve(state, scenario)
