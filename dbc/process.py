@@ -4,6 +4,7 @@ normal stops, and the stop summary goes to stdout as one JSON line (and to a fil
 import json
 import os
 import signal
+import threading
 
 # SCHED_FIFO priorities where permitted: the ECU above the plant above the loopback bus server
 # (all sleep-driven; a real-time bus should not delay or mis-stamp frames under load either)
@@ -12,13 +13,30 @@ RT_PRIORITY_PLANT = 45
 RT_PRIORITY_BUS = 40
 
 
-def set_fifo(priority: int) -> str:
-    """SCHED_FIFO at `priority` for this process (threads started later inherit it), where permitted."""
+def thread_ids() -> list[int]:
+    """Kernel ids of this process's threads (0, the calling thread, where /proc is missing)."""
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        return f"SCHED_FIFO priority {priority}"
+        return sorted(int(t) for t in os.listdir("/proc/self/task"))
+    except OSError:
+        return [0]
+
+
+def set_fifo(priority: int, per_thread: dict | None = None) -> str:
+    """SCHED_FIFO at `priority` for every thread of this process, where permitted; `per_thread`
+    maps thread names to their own priority. Linux keeps the policy per thread, so a thread
+    started before this call (a receive thread, a solver worker) would otherwise stay under
+    SCHED_OTHER and be preempted by every lower-priority real-time process; threads started
+    later inherit the caller's."""
+    per_thread = per_thread or {}
+    names = {t.native_id: t.name for t in threading.enumerate()}
+    try:
+        for tid in thread_ids():
+            prio = per_thread.get(names.get(tid), priority)
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
     except (AttributeError, PermissionError, OSError) as exc:
         return f"SCHED_OTHER (SCHED_FIFO not permitted: {getattr(exc, 'strerror', None) or exc})"
+    own = "".join(f", {name} {prio}" for name, prio in per_thread.items() if name in names.values())
+    return f"SCHED_FIFO priority {priority}{own}"
 
 
 def stop_on_signals(target) -> None:
@@ -30,11 +48,12 @@ def stop_on_signals(target) -> None:
 
 
 def drop_realtime() -> None:
-    """Back to SCHED_OTHER, for the work after the real-time part (files, summaries)."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    except (AttributeError, PermissionError, OSError):
-        pass
+    """Every thread back to SCHED_OTHER, for the work after the real-time part (files, summaries)."""
+    for tid in thread_ids():
+        try:
+            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        except (AttributeError, PermissionError, OSError):
+            pass
 
 
 def emit_summary(summary: dict, path: str | None = None) -> None:

@@ -11,9 +11,13 @@ import gc
 import os
 import sys
 
-from dbc.process import RT_PRIORITY_ECU, set_fifo
+from dbc.process import RT_PRIORITY_ECU, thread_ids, set_fifo
 
 SWITCH_INTERVAL_S = 0.0005   # GIL hand-over bound: the scheduler thread gets the GIL within 0.5 ms
+# below the scheduler (it must preempt a solve to send the fallback on time), above the plant
+# and the bus server (a solve must not wait for them): scheduler 50, solver 49, receive 48
+SOLVER_PRIORITY_BELOW = 1
+RX_PRIORITY_BELOW = 2
 
 
 def apply(priority: int | None = RT_PRIORITY_ECU, cpus: list[int] | None = None) -> dict:
@@ -21,12 +25,14 @@ def apply(priority: int | None = RT_PRIORITY_ECU, cpus: list[int] | None = None)
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     notes["gil_switch_interval_s"] = SWITCH_INTERVAL_S
     if priority:
-        notes["sched"] = set_fifo(priority)
+        notes["sched"] = set_fifo(priority, {"ecu-solver": max(priority - SOLVER_PRIORITY_BELOW, 1),
+                                             "ecu-rx": max(priority - RX_PRIORITY_BELOW, 1)})
     else:
         notes["sched"] = "SCHED_OTHER (real-time priority not requested)"
     if cpus:
         try:
-            os.sched_setaffinity(0, set(cpus))
+            for tid in thread_ids():           # per thread, like the policy
+                os.sched_setaffinity(tid, set(cpus))
             notes["affinity"] = sorted(os.sched_getaffinity(0))
         except (AttributeError, OSError) as exc:
             notes["affinity"] = f"not set ({getattr(exc, 'strerror', None) or exc})"
