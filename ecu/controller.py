@@ -192,21 +192,33 @@ class Controller:
         if self.layout.has_brakes:
             self._issued_tb = np.clip(np.asarray(brake_torque_nm, float), 0.0, limits.BRAKE_TORQUE_MAX_NM)
 
-    def prefetch(self) -> None:
-        """Run the C solver once more on the previous cycle's problem (its buffers are still in
-        place) and throw the result away: between two 35 ms ticks other processes evict the
-        solver's code and data from the caches, which made a solve in the ECU twice as slow as
-        back to back. The next solve() overwrites every buffer; no Python state is touched."""
-        if self._warm is None or self._last_inputs is None:
-            return
-        state, scenario = self._last_inputs
+    def prepare(self) -> None:
+        """Before the tick: write the shifted warm start and the horizon bounds into the solver's
+        input buffers. None of it depends on the coming snapshot (only x_0 does, and solve()
+        writes that), so it is work taken off the path from the tick to the command."""
         c = self._c
-        x0 = self.measured_x0(state)          # the Python path of solve(), for its caches too
-        self.parameters(state, scenario, out=c.p)
-        w0, lx0, lg0 = self._initial_guess(x0)
+        w0, lx0, lg0 = self._initial_guess(None)
         c.x0[:] = w0
         c.lam_x0[:] = lx0
         c.lam_g0[:] = lg0
+        c.lbx[:] = self._lbw
+        c.ubx[:] = self._ubw
+        self._prepared = self._warm is not None     # a cold start needs x_0 for its guess
+
+    def prefetch(self) -> None:
+        """prepare(), then run the C solver once on the previous cycle's data and throw the
+        result away: between two 35 ms ticks other processes evict the solver's code and data
+        from the caches, which made a solve in the ECU twice as slow as back to back. The
+        next solve() overwrites x_0 and p, and every output buffer."""
+        if self._warm is None or self._last_inputs is None:
+            return
+        self.prepare()
+        state, _ = self._last_inputs
+        c = self._c
+        x0 = self.measured_x0(state)          # the Python path of solve(), for its caches too
+        c.x0[:self.layout.nx] = x0
+        c.lbx[:self.layout.nx] = x0
+        c.ubx[:self.layout.nx] = x0
         c()
 
     def warm_up(self, solves: int = 3) -> float:
@@ -229,6 +241,7 @@ class Controller:
     def reset(self):
         """Forget the warm start, the last feasible plan and the issued command."""
         self._warm = None            # (w, lam_x, lam_g) of the last solve used for warm start
+        self._prepared = False       # prepare() has written the warm start for the next solve
         self._last_inputs = None     # (state, scenario) of the last solve, for prefetch()
         self._plan_x = None
         self._plan_u = None
@@ -277,9 +290,11 @@ class Controller:
         p[L.P_IBD] = 1.0 if (in_window and self.layout.has_brakes) else 0.0
         return p
 
-    def _initial_guess(self, x0: np.ndarray):
+    def _initial_guess(self, x0: np.ndarray | None):
         lay = self.layout
         if self._warm is None:
+            if x0 is None:
+                return np.zeros(lay.nw), np.zeros(lay.nw), np.zeros(lay.ng)
             X = np.tile(x0, (lay.N + 1, 1))
             k = np.arange(lay.N + 1)
             X[:, 4] = x0[4] + x0[0] * L.TS * k * math.cos(x0[3])
@@ -291,7 +306,8 @@ class Controller:
         Xs = np.vstack([X[1:], X[-1:]])
         Us = np.vstack([U[1:], U[-1:]])
         Us[0, lay.nc:] = 0.0
-        Xs[0] = x0
+        if x0 is not None:                    # None: prepare(), solve() writes x_0 later
+            Xs[0] = x0
         lX, lU = lay.split(lam_x)
         lam_xs = lay.join(np.vstack([lX[1:], lX[-1:]]), np.vstack([lU[1:], lU[-1:]]))
         # g = [gap_0, (gap_k, path_k) for k = 1..N-1]: block i belongs to stage i+1
@@ -306,18 +322,28 @@ class Controller:
 
     # --- solving --------------------------------------------------------------------------
     def solve(self, state: VehicleState, scenario: ScenarioInfo) -> SolveResult:
+        return self.finish(self.solve_c(state, scenario))
+
+    def solve_c(self, state: VehicleState, scenario: ScenarioInfo) -> tuple:
+        """The part of solve() up to the C call's return: (rc, qp status, qp iterations, SQP
+        iterations, wall time). first_command() reads the command straight from the output
+        buffer, so it can go out before finish() builds the plan and the warm start."""
         check_finite(state, "state")
         check_finite(scenario, "scenario")
         self._last_inputs = (state, scenario)
         lay, c = self.layout, self._c
         x0 = self.measured_x0(state)
         self.parameters(state, scenario, out=c.p)
-        w0, lx0, lg0 = self._initial_guess(x0)
-        c.x0[:] = w0
-        c.lam_x0[:] = lx0
-        c.lam_g0[:] = lg0
-        c.lbx[:] = self._lbw
-        c.ubx[:] = self._ubw
+        if self._prepared:
+            c.x0[:lay.nx] = x0
+        else:
+            w0, lx0, lg0 = self._initial_guess(x0)
+            c.x0[:] = w0
+            c.lam_x0[:] = lx0
+            c.lam_g0[:] = lg0
+            c.lbx[:] = self._lbw
+            c.ubx[:] = self._ubw
+        self._prepared = False
         c.lbx[:lay.nx] = x0
         c.ubx[:lay.nx] = x0
         rc, qp_status, qp_iter, sqp_iter, dt = c()
@@ -327,7 +353,24 @@ class Controller:
             c.lam_g0[:] = c.lam_g
             rc2, qs2, qi2, si2, dt2 = c()
             rc, qp_status, qp_iter, sqp_iter, dt = rc2, qs2, qp_iter + qi2, sqp_iter + si2, dt + dt2
-        return self._finish(rc, qp_status, qp_iter, sqp_iter, dt)
+        return rc, qp_status, qp_iter, sqp_iter, dt
+
+    def first_command(self, raw: tuple):
+        """(road_wheel_angle_cmd_rad, brake torques [N m] array) of step 1 of the solve solve_c()
+        just returned, or None when that solve is not usable (the same test as finish())."""
+        rc, qp_status = raw[0], raw[1]
+        c, lay = self._c, self.layout
+        if rc != 0 or qp_status != 0 or not (np.isfinite(c.x).all() and math.isfinite(c.f[0])):
+            return None
+        i = lay.x_index(1)
+        angle = min(max(float(c.x[i + 6]), -limits.ROAD_WHEEL_ANGLE_MAX_RAD), limits.ROAD_WHEEL_ANGLE_MAX_RAD)
+        if not lay.has_brakes:
+            return angle, np.zeros(4)
+        return angle, np.clip(c.x[i + 11:i + 15] * L.TORQUE_SCALE_NM, 0.0, limits.BRAKE_TORQUE_MAX_NM)
+
+    def finish(self, raw: tuple) -> SolveResult:
+        """The SolveResult of the solve solve_c() returned; keeps the plan and the warm start."""
+        return self._finish(*raw)
 
     def _finish(self, rc, qp_status, qp_iter, sqp_iter, dt) -> SolveResult:
         lay, c = self.layout, self._c

@@ -114,7 +114,8 @@ class EcuRuntime:
         self.worker = SolverWorker(controller, injection or Injection(), deliver=self._deliver)
         self._send_lock = threading.RLock()  # the worker and the scheduler both send frames
         self._open_cycle = None              # the cycle whose command the worker may still send
-        self._delivered = None               # the last outcome the worker sent itself
+        self._delivered = None               # (cycle, send time) of the last command the worker sent
+        self._send_at_s = 0.0                # the open cycle's send slot (monotonic)
         self.packer = Packer()
         self.counters = Counters()
         self.history = History()
@@ -153,18 +154,21 @@ class EcuRuntime:
         self._send(self._command_frames(k, angle, brake))
         return time.monotonic()
 
-    def _deliver(self, outcome) -> None:
-        """Worker thread: a feasible plan for the cycle still open goes to the bus right away
-        (no wake-up of the scheduler in between); once the scheduler has closed the cycle at its
-        send deadline, the result is only kept as warm start and the fallback has gone out."""
-        if outcome.plan is None:
-            return
+    def _deliver(self, job: int, angle: float, brake) -> float | None:
+        """Worker thread, the moment a feasible command is ready: its frames go to the bus at the
+        send slot (tick + slot) if it is early, at once if it is later, with no hand-over to the
+        scheduler in between. Once the scheduler has closed the cycle at its send deadline the
+        command is dropped (the fallback has gone out) and None is returned."""
+        frames = self._command_frames(job, angle, brake)      # packed before the slot: only the write is at the instant
         with self._send_lock:
-            if self._open_cycle != outcome.job:
-                return
+            if self._open_cycle != job:
+                return None
+            sleep_until(self._send_at_s)       # returns at once when the slot has passed
+            self._send(frames)
+            sent = time.monotonic()
             self._open_cycle = None
-            outcome.sent_s = self._send_command(outcome.job, float(outcome.plan[0, 0]), outcome.plan[0, 1:])
-            self._delivered = outcome
+            self._delivered = (job, sent)
+            return sent
 
     def _fallback_command(self, k: int):
         if self.plan is None:
@@ -236,25 +240,19 @@ class EcuRuntime:
             reset, self.need_reset = self.need_reset, False
             if self.lockstep:
                 outcome = self.worker.solve_now(k, state, scenario, reset, issued)
-            elif self.worker.post(k, state, scenario, reset, issued):
-                # a result ready before the send slot waits for it: commands leave at tick + slot,
-                # so solve-time jitter does not reach the command rhythm
-                outcome = self.worker.wait(k, tick_s + self.send_slot_s)
-                if outcome is None:
-                    # past the slot: the worker sends the moment it is done, until the deadline
-                    with self._send_lock:
-                        self._open_cycle = k
+            else:
+                with self._send_lock:
+                    self._open_cycle, self._send_at_s = k, tick_s + self.send_slot_s
+                if self.worker.post(k, state, scenario, reset, issued):
+                    # the worker sends a feasible command itself (_deliver); the scheduler waits
+                    # until the send deadline, then closes the cycle: from then on only the fallback
                     outcome = self.worker.wait(k, tick_s + self.send_deadline_s)
-                    with self._send_lock:
-                        self._open_cycle = None   # the send deadline: from now on only the fallback
-                        if outcome is None and self._delivered is not None and self._delivered.job == k:
-                            outcome = self._delivered  # sent by the worker just as the deadline came
-                elif outcome.plan is not None:
-                    # frames packed now, handed to the bus at the slot: only the write is at the instant
-                    frames = self._command_frames(k, float(outcome.plan[0, 0]), outcome.plan[0, 1:])
-                    sleep_until(tick_s + self.send_slot_s)
-                    self._send(frames)
-                    outcome.sent_s = time.monotonic()
+                with self._send_lock:
+                    self._open_cycle = None
+                    delivered = self._delivered is not None and self._delivered[0] == k
+                if outcome is None and delivered:
+                    # sent just as the deadline came: the plan follows within microseconds
+                    outcome = self.worker.wait(k, tick_s + self.period_s - self.prefetch_lead_s)
             if outcome is None:
                 c.deadline_misses += 1
                 c.consecutive_misses += 1
@@ -292,10 +290,11 @@ class EcuRuntime:
         self.history.add(tick_s=tick_s, lateness_s=lateness_s, latency_s=latency if command is not None else np.nan,
                          input_age_s=input_age if fresh else np.nan,
                          mode=self.mode, sent_s=sent_s,
-                         # where the latency goes: tick -> worker start, worker (Python + C), outcome -> frames sent
+                         # where the latency goes: tick -> worker start, worker start -> command ready
+                         # (Python + C), ready -> frames sent (packing, the wait for the slot, the write)
                          to_worker_s=outcome.started_s - tick_s if outcome is not None and not self.lockstep else np.nan,
-                         worker_s=outcome.finished_s - outcome.started_s if outcome is not None else np.nan,
-                         to_send_s=sent_s - outcome.finished_s if outcome is not None and not self.lockstep else np.nan)
+                         worker_s=outcome.ready_s - outcome.started_s if outcome is not None else np.nan,
+                         to_send_s=sent_s - outcome.ready_s if outcome is not None and not self.lockstep else np.nan)
 
     # --- loops --------------------------------------------------------------------------------
     def _gc_in_slack(self, k: int, next_tick_s: float):

@@ -39,6 +39,7 @@ class Outcome:
     injected_failure: bool
     injected_delay: bool
     started_s: float = 0.0    # monotonic: the worker picked the job up
+    ready_s: float = 0.0      # monotonic: the command was ready (C call returned, injected delay served)
     finished_s: float = 0.0   # monotonic: the outcome (plan included) was ready
     sent_s: float | None = None   # monotonic: its command frames were handed to the bus by the worker
 
@@ -56,8 +57,9 @@ def plan_commands(plan_x: np.ndarray, has_brakes: bool) -> np.ndarray:
 class SolverWorker:
     def __init__(self, controller, injection: Injection | None = None, history: int = 1 << 17, deliver=None):
         self.controller = controller
-        # called in the worker thread with each outcome before the scheduler sees it: lets the
-        # runtime hand a feasible command to the bus at once, without a thread hand-over
+        # deliver(job, angle_rad, brake_nm) -> monotonic send time or None: called in the worker
+        # thread with a feasible command as soon as the C call returns, before the plan and the
+        # warm start are built, so the runtime can hand it to the bus without a thread hand-over
         self.deliver = deliver
         # wall time of every finished C solve, late ones included (fixed size: no growth)
         self.solve_times_s = np.full(history, np.nan)
@@ -110,7 +112,7 @@ class SolverWorker:
             self._cv.notify_all()
         self._thread.join(1.0)
 
-    def _solve(self, job, state, scenario, reset, issued_brake_nm) -> Outcome:
+    def _solve(self, job, state, scenario, reset, issued_brake_nm, deliver=None) -> Outcome:
         started = time.monotonic()
         ctrl, inj = self.controller, self.injection
         if reset:
@@ -118,25 +120,30 @@ class SolverWorker:
         if issued_brake_nm is not None:
             ctrl.note_issued(issued_brake_nm)   # the Tb_cal memory is what actually went out (fallback steps too)
         try:
-            result = ctrl.solve(state, scenario)
+            raw = ctrl.solve_c(state, scenario)
             error = None
         except ValueError as exc:          # non-finite input: refused before the C call
-            result, error = None, str(exc)
-        plan = None
+            raw, error = None, str(exc)
         injected_failure = inj._due(job, inj.fail_every, inj.failures_done)
         if injected_failure:
             inj.failures_done += 1
-        elif result is not None and result.ok:
+        command = ctrl.first_command(raw) if raw is not None and not injected_failure else None
+        injected_delay = inj._due(job, inj.delay_every, inj.delays_done) and inj.delay_s > 0
+        if injected_delay:
+            inj.delays_done += 1
+            time.sleep(inj.delay_s)
+        ready = time.monotonic()
+        sent = deliver(job, *command) if deliver is not None and command is not None else None
+        # after the command is out: the plan (fallback steps), the warm start, the records
+        result = ctrl.finish(raw) if raw is not None else None
+        plan = None
+        if result is not None and result.ok and not injected_failure:
             plan = plan_commands(result.plan_x, ctrl.layout.has_brakes)
             ctrl.command(1)                    # the step that goes out now becomes the Tb_cal memory
         if result is not None:
             self.solve_times_s[self.solves % len(self.solve_times_s)] = result.solve_time_s
             self.solves += 1
-        injected_delay = inj._due(job, inj.delay_every, inj.delays_done) and inj.delay_s > 0
-        if injected_delay:
-            inj.delays_done += 1
-            time.sleep(inj.delay_s)
-        return Outcome(job, result, plan, error, injected_failure, injected_delay, started, time.monotonic())
+        return Outcome(job, result, plan, error, injected_failure, injected_delay, started, ready, time.monotonic(), sent)
 
     def _run(self):
         while True:
@@ -151,9 +158,7 @@ class SolverWorker:
                 if prefetch:
                     self.controller.prefetch()
                 continue
-            outcome = self._solve(*job)
-            if self.deliver is not None:
-                self.deliver(outcome)
+            outcome = self._solve(*job, deliver=self.deliver)
             with self._cv:
                 self._outcome = outcome
                 self.busy = False
