@@ -18,18 +18,19 @@ def logistic_slope_for_c2(c2_mps2: float, speed_mps: float, amplitude_m: float) 
     return math.sqrt(6.0 * math.sqrt(3.0) * c2_mps2 / (speed_mps ** 2 * abs(amplitude_m)))
 
 
-def lane_change_reference(x_m, vx_mps, amplitude_m: float, slope_per_m: float, x_inflection_m: float):
+def lane_change_reference(x_m, vx_mps, amplitude_m: float, slope_per_m: float, x_inflection_m: float, xp=np):
     """y_ref [m], psi_ref [rad], r_ref [rad/s] at road positions x_m for longitudinal speed vx_mps.
 
     psi_ref = atan(dy/dx); r_ref = d psi_ref / dt = vx * y'' / (1 + y'^2)  (paper-notes §1.2).
-    Works on scalars and numpy arrays.
+    Works on scalars and numpy arrays; `xp` is the array namespace (the ECU also evaluates it
+    on CasADi symbols to generate C, see ecu.online).
     """
-    x = np.asarray(x_m, dtype=float)
-    z = np.clip(slope_per_m * (x - x_inflection_m), -60.0, 60.0)
-    sigma = 1.0 / (1.0 + np.exp(-z))
+    x = xp.asarray(x_m, dtype=float)
+    z = xp.clip(slope_per_m * (x - x_inflection_m), -60.0, 60.0)
+    sigma = 1.0 / (1.0 + xp.exp(-z))
     y = amplitude_m * sigma
     dy = amplitude_m * slope_per_m * sigma * (1.0 - sigma)
     d2y = amplitude_m * slope_per_m ** 2 * sigma * (1.0 - sigma) * (1.0 - 2.0 * sigma)
-    psi = np.arctan(dy)
-    r = np.asarray(vx_mps, dtype=float) * d2y / (1.0 + dy ** 2)
+    psi = xp.arctan(dy)
+    r = xp.asarray(vx_mps, dtype=float) * d2y / (1.0 + dy ** 2)
     return y, psi, r

@@ -33,8 +33,8 @@ from ecu.codegen_patch import PATCH_VERSION, apply_all
 
 _ROOT = Path(__file__).resolve().parent
 # every source file whose content changes the generated C
-SOURCES = [_ROOT / f for f in ("models.py", "ocp.py", "layout.py", "calibration.py",
-                               "codegen_patch.py", "codegen.py")] + [_ROOT.parent / "dbc" / "limits.py"]
+SOURCES = [_ROOT / f for f in ("models.py", "ocp.py", "layout.py", "calibration.py", "online.py", "dugoff.py",
+                               "codegen_patch.py", "codegen.py")] + [_ROOT.parent / "dbc" / f for f in ("limits.py", "reference.py")]
 CONFIGS = [calibration.VEHICLE_FILE, calibration.CONTROLLER_FILE]
 LIB_NAME = "solver"   # C symbol prefix of the generated function
 
@@ -94,11 +94,13 @@ def generate_c(controller: str, out_dir: Path, nf: bool | None = None) -> Path:
     import casadi as ca  # build time only
 
     from ecu.ocp import sqp_rti_solver
+    from ecu.online import casadi_function, prebrake_speed_weight
     tun = calibration.load_tuning()
     solver, _ = sqp_rti_solver(controller, tun=tun, fname=LIB_NAME)
     out_dir.mkdir(parents=True, exist_ok=True)
     cg = ca.CodeGenerator(f"{LIB_NAME}.c", {"with_header": True})
     cg.add(solver)
+    cg.add(casadi_function(controller, calibration.load_vehicle(), prebrake_speed_weight(controller, tun)))   # x_0 and p from a snapshot
     cg.generate(str(out_dir) + os.sep)
     c_file = out_dir / f"{LIB_NAME}.c"
     src = c_file.read_text()

@@ -26,9 +26,7 @@ import numpy as np
 
 from dbc import limits
 from dbc.contract import ScenarioInfo, VehicleState
-from dbc.reference import lane_change_reference
-from ecu import calibration, codegen, layout as L
-from ecu.dugoff import cornering_stiffness
+from ecu import calibration, codegen, layout as L, online
 from ecu.layout import CONTROLLERS
 
 __all__ = ["Controller", "SolveResult", "CONTROLLERS", "STATUS_TEXT"]
@@ -38,6 +36,11 @@ STATUS_TEXT = {0: "success", 1: "QP max iterations", 2: "QP min step", 3: "QP Na
                10: "solver returned an error", 11: "non-finite plan"}
 
 _DP = ctypes.POINTER(ctypes.c_double)
+# a straight run, no lead, no pre-braking: for warm-up solves and for x_0 alone (it reads no scenario)
+_NEUTRAL_SCENARIO = ScenarioInfo(scenario_id=0, set_id=0, speed_set_mps=20.0, mu_nominal=0.9, wind_speed_mps=0.0,
+                                 c2_mps2=0.0, ref_amplitude_m=0.0, ref_slope_per_m=0.1, ref_inflection_x_m=500.0,
+                                 trigger_x_m=0.0, lead_rear_x_m=0.0, lead_center_y_m=0.0, lead_length_m=0.0,
+                                 lead_width_m=0.0, prebrake_decel_mps2=0.0, prebrake_start_x_m=0.0, duration_s=0.0)
 
 
 @dataclass
@@ -151,6 +154,33 @@ class _CSolver:
         return rc, int(self._stats[0]), int(self._stats[1]), int(self._stats[2]), dt
 
 
+class _COnline:
+    """The generated `online(m) -> (x0, p)` (ecu.online) bound to fixed buffers: one ctypes call."""
+
+    def __init__(self, lib, meas: np.ndarray, x0: np.ndarray, p: np.ndarray):
+        fn = lib.online
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ctypes.POINTER(ctypes.c_void_p), ctypes.POINTER(ctypes.c_void_p),
+                       ctypes.POINTER(ctypes.c_longlong), _DP, ctypes.c_int]
+        sz = [ctypes.c_longlong() for _ in range(4)]
+        lib.online_work.argtypes = [ctypes.POINTER(ctypes.c_longlong)] * 4
+        if lib.online_work(*[ctypes.byref(v) for v in sz]):
+            raise RuntimeError("online_work failed")
+        n_arg, n_res, n_iw, n_w = (v.value for v in sz)
+        self._keep = (meas, x0, p)
+        self._iw = np.zeros(max(n_iw, 1), dtype=np.int64)
+        self._w = np.zeros(max(n_w, 1))
+        self._arg = (ctypes.c_void_p * max(n_arg, 1))(meas.ctypes.data)
+        self._res = (ctypes.c_void_p * max(n_res, 2))(x0.ctypes.data, p.ctypes.data)
+        self._args = (self._arg, self._res, self._iw.ctypes.data_as(ctypes.POINTER(ctypes.c_longlong)),
+                      self._w.ctypes.data_as(_DP), 0)
+        self._fn = fn
+
+    def __call__(self) -> None:
+        if self._fn(*self._args):
+            raise RuntimeError("online() failed")
+
+
 class Controller:
     """One NMPC (planar, nl-bicycle or lin-bicycle) with its warm start and last feasible plan."""
 
@@ -166,10 +196,11 @@ class Controller:
         self._lbg, self._ubg = lay.g_bounds()
         self._c.lbg[:] = self._lbg
         self._c.ubg[:] = self._ubg
-        self._xlb, self._xub = lay.state_bounds()
-        self._steps = np.arange(1, lay.N + 1)
+        self._meas = np.zeros(online.N_MEAS)
+        self._x0 = np.zeros(lay.nx)
+        self._online = _COnline(self._c.lib, self._meas, self._x0, self._c.p)
         self._second_below_s = float(self.tuning.solver.get("second_iteration_below_s", 0.0))
-        self._vx_weight = float(self.tuning.weights["vx_prebrake"]) if lay.has_brakes else 0.0
+        self._vx_weight = online.prebrake_speed_weight(name, self.tuning)
         self.reset()
 
     # --- construction -------------------------------------------------------------------
@@ -213,9 +244,8 @@ class Controller:
         if self._warm is None or self._last_inputs is None:
             return
         self.prepare()
-        state, _ = self._last_inputs
         c = self._c
-        x0 = self.measured_x0(state)          # the Python path of solve(), for its caches too
+        x0 = self._load_inputs(*self._last_inputs)     # the path of solve(), for its caches too
         c.x0[:self.layout.nx] = x0
         c.lbx[:self.layout.nx] = x0
         c.ubx[:self.layout.nx] = x0
@@ -230,10 +260,7 @@ class Controller:
                              x_m=0.0, y_m=0.0, road_wheel_angle_rad=0.0, brake_torque_nm=(0.0,) * 4,
                              wheel_speed_radps=(speed / self.vehicle.wheel_radius_m,) * 4, ax_mps2=0.0, ay_mps2=0.0,
                              drive_torque_nm=0.0)
-        scenario = ScenarioInfo(scenario_id=0, set_id=0, speed_set_mps=speed, mu_nominal=0.9, wind_speed_mps=0.0,
-                                c2_mps2=0.0, ref_amplitude_m=0.0, ref_slope_per_m=0.1, ref_inflection_x_m=500.0,
-                                trigger_x_m=0.0, lead_rear_x_m=0.0, lead_center_y_m=0.0, lead_length_m=0.0,
-                                lead_width_m=0.0, prebrake_decel_mps2=0.0, prebrake_start_x_m=0.0, duration_s=0.0)
+        scenario = dataclasses.replace(_NEUTRAL_SCENARIO, speed_set_mps=speed)
         slowest = max(self.solve(state, scenario).solve_time_s for _ in range(solves))
         self.reset()
         return slowest
@@ -253,42 +280,33 @@ class Controller:
         return self._plan_x is not None
 
     # --- problem data ------------------------------------------------------------------
+    # x_0 and p come from ecu.online; the runtime path uses its generated C (_load_inputs),
+    # these numpy twins serve tests and tools
     def measured_x0(self, st: VehicleState) -> np.ndarray:
-        x = np.empty(self.layout.nx)
-        x[:7] = (st.vx_mps, st.vy_mps, st.yaw_rate_radps, st.yaw_rad, st.x_m, st.y_m, st.road_wheel_angle_rad)
-        if self.layout.has_brakes:
-            kn = L.TORQUE_SCALE_NM
-            x[7:11] = np.clip(np.asarray(st.brake_torque_nm, float), 0.0, limits.BRAKE_TORQUE_MAX_NM) / kn
-            x[11:15] = (x[7:11] * kn if self._issued_tb is None else self._issued_tb) / kn
-        return np.clip(x, self._xlb, self._xub)
+        return self.online_data_numpy(st, None)[0]
 
     def parameters(self, st: VehicleState, sc: ScenarioInfo, out: np.ndarray | None = None) -> np.ndarray:
-        p = np.zeros(self.layout.np) if out is None else out
-        veh = self.vehicle
-        vx = max(st.vx_mps, limits.SPEED_MIN_MPS)
-        if self.name == "lin-bicycle":
-            p[L.P_CALPHA:L.P_CALPHA + 4] = (veh.c_alpha_front_npr,) * 2 + (veh.c_alpha_rear_npr,) * 2
-        else:
-            p[L.P_CALPHA:L.P_CALPHA + 4] = cornering_stiffness(
-                veh, sc.mu_nominal, vx, st.vy_mps, st.yaw_rate_radps, st.road_wheel_angle_rad,
-                st.wheel_speed_radps, st.ax_mps2, st.ay_mps2, bicycle=self.name != "planar")
-        p[L.P_DRIVE] = st.drive_torque_nm
-        p[L.P_MU] = sc.mu_nominal
-        xs = st.x_m + vx * L.TS * self._steps
-        y, psi, r = lane_change_reference(xs, vx, sc.ref_amplitude_m, sc.ref_slope_per_m, sc.ref_inflection_x_m)
-        p[L.P_YREF:L.P_YREF + L.N] = y
-        p[L.P_PSIREF:L.P_PSIREF + L.N] = psi
-        p[L.P_RREF:L.P_RREF + L.N] = r
-        # pre-braking: v_ref(t) = v - a t, written in position (v^2 = v0^2 - 2 a s) so it is a
-        # pure function of where the car is, like the lateral reference
-        pre = (sc.prebrake_decel_mps2 > 0.0) & (xs >= sc.prebrake_start_x_m) & (xs < sc.trigger_x_m)
-        s = np.maximum(xs - sc.prebrake_start_x_m, 0.0)
-        vref = np.sqrt(np.maximum(sc.speed_set_mps ** 2 - 2.0 * sc.prebrake_decel_mps2 * s, limits.SPEED_MIN_MPS ** 2))
-        p[L.P_VXREF:L.P_VXREF + L.N] = np.where(pre, vref, vx)
-        p[L.P_VXW:L.P_VXW + L.N] = np.where(pre, self._vx_weight, 0.0)
-        in_window = sc.prebrake_decel_mps2 > 0.0 and sc.prebrake_start_x_m <= st.x_m < sc.trigger_x_m
-        p[L.P_IBD] = 1.0 if (in_window and self.layout.has_brakes) else 0.0
+        p = self.online_data_numpy(st, sc)[1]
+        if out is not None:
+            out[:] = p
+            return out
         return p
+
+    def online_data_numpy(self, st: VehicleState, sc: ScenarioInfo | None):
+        sc = sc if sc is not None else _NEUTRAL_SCENARIO
+        return online.online_data(self.name, self.vehicle, self._vx_weight,
+                                  online.measurement(st, sc, self._issued_tb), xp=np)
+
+    def _load_inputs(self, state: VehicleState, scenario: ScenarioInfo) -> np.ndarray:
+        """The generated `online` function writes x_0 (returned) and p (into the solver's
+        parameter buffer) from the snapshot; refuses non-finite inputs before any C runs."""
+        m = online.measurement(state, scenario, self._issued_tb, out=self._meas)
+        if not math.isfinite(m.sum()):          # one test each cycle; the field is named on failure only
+            check_finite(state, "state")
+            check_finite(scenario, "scenario")
+            raise ValueError("non-finite input; refusing to solve")
+        self._online()
+        return self._x0
 
     def _initial_guess(self, x0: np.ndarray | None):
         lay = self.layout
@@ -328,12 +346,9 @@ class Controller:
         """The part of solve() up to the C call's return: (rc, qp status, qp iterations, SQP
         iterations, wall time). first_command() reads the command straight from the output
         buffer, so it can go out before finish() builds the plan and the warm start."""
-        check_finite(state, "state")
-        check_finite(scenario, "scenario")
-        self._last_inputs = (state, scenario)
         lay, c = self.layout, self._c
-        x0 = self.measured_x0(state)
-        self.parameters(state, scenario, out=c.p)
+        x0 = self._load_inputs(state, scenario)
+        self._last_inputs = (state, scenario)
         if self._prepared:
             c.x0[:lay.nx] = x0
         else:
