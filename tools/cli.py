@@ -12,6 +12,7 @@ DESCRIPTION = """User tools of the HIL NMPC prototype.
   vcan        bring vcan0 up (`hil vcan up`) or say why it cannot (`hil vcan status`)
   bus-check   two processes exchange protected frames; round trip, losses, rejections
   dbc-report  messages, senders, cycle times, bus load, unprotected messages
+  timing-bench  the demo N times: latency, period jitter, solve time per run, against the targets
 
 Bus specs (--bus): socketcan:vcan0 | loopback[:PORT] | auto | interface=NAME,channel=CH[,bitrate=N]
 """
@@ -58,6 +59,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=3.0)
     p.add_argument("--json", action="store_true")
 
+    p = sub.add_parser("timing-bench", help="repeat the real-time demo; ECU timing figures per run and over runs")
+    p.add_argument("--runs", type=int, default=5)
+    p.add_argument("--bus", default="loopback", help="bus spec (default loopback, as the ECU targets are set on)")
+    p.add_argument("--scenario", default="nominal")
+    p.add_argument("--controller", default="planar")
+    p.add_argument("-o", "--output", default="out/timing", metavar="DIR")
+    p.add_argument("--json", action="store_true")
+
     p = sub.add_parser("dbc-report", help="DBC messages, cycle times, bus load at 500 kbit/s")
     p.add_argument("--dbc", default=None)
     p.add_argument("--json", action="store_true")
@@ -90,6 +99,9 @@ def main(argv=None) -> int:
     if args.command == "bus-check":
         from tools import bus_check
         return bus_check.main(args)
+    if args.command == "timing-bench":
+        from tools import timing_bench
+        return timing_bench.main(args)
     if args.command == "dbc-report":
         from tools import dbc_report
         return dbc_report.main(args)

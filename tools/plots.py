@@ -189,3 +189,22 @@ def solve_time_bars(path, labels, p50, p99, mx, limit_ms=35.0) -> Path:
     ax.legend(loc="best")
     ax.set_title("Solve time per run")
     return _save(fig, path)
+
+
+def timing_runs(results, targets: dict, path) -> Path:
+    """`hil timing-bench`: per run, the tick->command latency p99, the period deviation p99 on the
+    bus and the solve-time p99, with the targets as dashed lines."""
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
+    runs = np.arange(1, len(results) + 1)
+    panels = (("latency_ms_p99", "latency tick -> command p99 [ms]"),
+              ("period_ms_p99_dev", "command period |dev from 35 ms| p99, on the bus [ms]"),
+              ("solve_ms_p99", "solve time p99 [ms]"))
+    for ax, (name, label) in zip(axes, panels):
+        ax.bar(runs, [r[name] for r in results], color="tab:blue")
+        if name in targets:
+            ax.axhline(targets[name], color="tab:red", ls="--", label=f"target {targets[name]}")
+            ax.legend(loc="lower right")
+        ax.set_xlabel("run")
+        ax.set_title(label, fontsize=9)
+        ax.set_xticks(runs)
+    return _save(fig, path)
