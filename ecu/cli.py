@@ -5,6 +5,7 @@ import json
 import sys
 
 from dbc.process import RT_PRIORITY_ECU
+from ecu.runtime import PREFETCH_LEAD_S, SEND_DEADLINE_S, SEND_SLOT_S
 
 DESCRIPTION = """Integrated NMPC ECU (steering + four-wheel differential braking), 35 ms cycle.
 
@@ -25,13 +26,14 @@ def build_parser():
     p.add_argument("--lockstep", action="store_true", help="cycle on the plant's samples instead of the wall clock")
     p.add_argument("--summary", default=None, metavar="FILE", help="also write the stop summary JSON here")
     p.add_argument("--cycles", type=int, default=None, help="stop after this many cycles (default: until SIGINT/SIGTERM)")
-    p.add_argument("--send-deadline-ms", type=float, default=10.0, help="new solution due this long after the tick")
-    p.add_argument("--send-slot-ms", type=float, default=2.5,
+    p.add_argument("--send-deadline-ms", type=float, default=SEND_DEADLINE_S * 1e3, help="new solution due this long after the tick")
+    p.add_argument("--send-slot-ms", type=float, default=SEND_SLOT_S * 1e3,
                    help="a solution ready earlier is sent at tick + this (fixed output instant); 0: at once")
     p.add_argument("--time-dilation", type=float, default=1.0, metavar="F",
                    help="stretch the cycle to F x 35 ms of wall time (emulated machines); the plant needs the same F")
-    p.add_argument("--prefetch-lead-ms", type=float, default=4.5,
-                   help="cache warm-up solve this long before each tick (0: off)")
+    p.add_argument("--prefetch-lead-ms", type=float, default=PREFETCH_LEAD_S * 1e3,
+                   help="the RTI preparation phase (linearisation on the latest snapshot, a cache warm-up QP) "
+                        "this long before each tick (0: off, both phases after the tick)")
     p.add_argument("--rt-priority", type=int, default=RT_PRIORITY_ECU, help="SCHED_FIFO priority where permitted (0: do not ask)")
     p.add_argument("--cpu", type=int, action="append", default=None, help="pin to this CPU (repeatable)")
     g = p.add_argument_group("fault injection (test hooks on the real path)")

@@ -89,22 +89,25 @@ def _say(progress: bool, msg: str):
         print(msg, file=sys.stderr, flush=True)
 
 
-def generate_c(controller: str, out_dir: Path, nf: bool | None = None) -> Path:
-    """Generate and patch the C source of `controller` into out_dir; returns the .c path."""
+def generate_c(controller: str, out_dir: Path) -> Path:
+    """Generate and patch the C source of `controller` into out_dir; returns the .c path. One
+    library, four entry points: prep, qp and cost_gradient (the two phases of an SQP real-time
+    iteration, ecu.ocp.rti_functions) and online (x_0 and p from a snapshot, ecu.online)."""
     import casadi as ca  # build time only
 
-    from ecu.ocp import sqp_rti_solver
+    from ecu.ocp import rti_functions
     from ecu.online import casadi_function, prebrake_speed_weight
     tun = calibration.load_tuning()
-    solver, _ = sqp_rti_solver(controller, tun=tun, fname=LIB_NAME)
+    prep, qp, cost_gradient, _ = rti_functions(controller, tun=tun)
     out_dir.mkdir(parents=True, exist_ok=True)
     cg = ca.CodeGenerator(f"{LIB_NAME}.c", {"with_header": True})
-    cg.add(solver)
-    cg.add(casadi_function(controller, calibration.load_vehicle(), prebrake_speed_weight(controller, tun)))   # x_0 and p from a snapshot
+    cg.add(prep)
+    cg.add(qp)
+    cg.add(cost_gradient)
+    cg.add(casadi_function(controller, calibration.load_vehicle(), prebrake_speed_weight(controller, tun)))
     cg.generate(str(out_dir) + os.sep)
     c_file = out_dir / f"{LIB_NAME}.c"
-    src = c_file.read_text()
-    c_file.write_text(apply_all(src, nf=bool(tun.solver["nf_patch"]) if nf is None else nf))
+    c_file.write_text(apply_all(c_file.read_text()))
     return c_file
 
 

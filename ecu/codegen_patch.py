@@ -1,4 +1,4 @@
-"""Edits to the C that CasADi 3.8.2 generates for sqpmethod + HPIPM.
+"""Edits to the C that CasADi 3.8.2 generates for the HPIPM QP (conic) of ecu.ocp.rti_functions.
 
 Each patch finds an exact anchor line and raises PatchError when it is missing, so a
 CasADi upgrade that changes the generated code stops the build instead of silently
@@ -10,16 +10,11 @@ shipping an unpatched solver (tests/ecu/test_codegen_patch.py checks this).
    its exit test (every QP to iter_max, status 1). Fix: call
    d_ocp_qp_ipm_arg_set_default(mode, &p.hpipm_options) before the first assignment;
    the generated assignments that follow still override the defaults.
-2. Statistics: record the HPIPM status (worst over the SQP iterations of one call), the
-   summed IPM iterations and the SQP iteration count in file-scope variables, read by
-   the exported hil_solver_stats(); the generated solver otherwise drops the QP status.
-3. Iteration cap at run time: the SQP max_iter test compares against hil_max_iter
-   (set by hil_set_max_iter(), default the configured max_iter), so the runtime can
-   spend a second RTI iteration when time allows and the tests can iterate to
-   convergence with the same binary.
-4. Optional "nf" (perf-probe step 8): the same cap also as the first statement of the
-   SQP loop, which skips the re-linearisation after the last step (it only feeds the
-   convergence test). f and g outputs are then those of the last linearisation point.
+2. Statistics: record the HPIPM status and IPM iteration count of the last QP in
+   file-scope variables, read by the exported hil_qp_stats(); the generated QP function
+   otherwise only returns -1 for any non-zero status.
+(3., 4. were the SQP iteration cap and the "nf" skip of sqpmethod's final re-linearisation;
+   the SQP loop is now the runtime's, one prep + one qp per iteration, ecu.ocp.rti_functions.)
 5. Persistent HPIPM memory: casadi_hpipm_solve mallocs its five HPIPM blocks (dims, QP,
    solution, IPM arguments, IPM workspace; ~0.3 MB), creates (zero-fills) the HPIPM
    structures in them and frees them again on every QP. Above glibc's mmap threshold
@@ -38,14 +33,11 @@ from __future__ import annotations
 
 import re
 
-PATCH_VERSION = "hil-2"
+PATCH_VERSION = "hil-3"
 
 _MU0 = re.compile(r"^(?P<ind>[ \t]*)p\.hpipm_options\.mu0 = [^;]*;[ \t]*$", re.M)
 _MODE = re.compile(r"^[ \t]*p\.hpipm_options\.mode = (?P<mode>\d+);[ \t]*$", re.M)
 _HPIPM_SOLVE = "  casadi_hpipm_solve(&d, arg, res, iw, w);\n"
-_LOOP = "  /* MAIN OPTIMIZATION LOOP */\n  while (1) {\n"
-_COUNTER = "    /* Increase counter */\n    iter_count++;\n"
-_MAXITER = re.compile(r"^    if \(iter_count >= (?P<n>\d+)\) break;\n", re.M)
 _HPIPM_FN = ("int casadi_hpipm_solve(struct casadi_hpipm_data* d, const double** arg, double** res, "
              "casadi_int* iw, double* w) {\n")
 _HPIPM_MALLOC = re.compile(r"^(?P<ind>[ \t]*)void \*(?P<name>\w+_mem) = malloc\((?P<size>\w+_size)\);[ \t]*$", re.M)
@@ -89,28 +81,16 @@ def patch_hpipm_arg_defaults(src: str) -> str:
     return src[: mu0.start()] + call + src[mu0.start():]
 
 
-def patch_stats_and_iterations(src: str, nf: bool) -> str:
-    m = _one(_MAXITER, src, "iteration cap")
-    max_iter = int(m.group("n"))
-    head = ("/* hil: solver statistics and run-time iteration cap (ecu/codegen_patch.py) */\n"
-            "static int hil_qp_status = 0;\nstatic long long hil_qp_iter = 0;\n"
-            "static long long hil_sqp_iter = 0;\n"
-            f"static long long hil_max_iter = {max_iter};\n")
-    src = src[: m.start()] + "    if (iter_count >= hil_max_iter) break;\n" + src[m.end():]
+def patch_qp_stats(src: str) -> str:
+    """Patch 2: keep the HPIPM status and IPM iteration count of the last QP (the generated QP
+    function only returns -1 on any non-zero status) for the exported hil_qp_stats()."""
     i = _one(_HPIPM_SOLVE, src, "QP status hook")
-    hook = ("  if (d.return_status > hil_qp_status || d.return_status < 0) hil_qp_status = d.return_status;\n"
-            "  if (d.iter_count > 0) hil_qp_iter += d.iter_count;\n")
+    hook = "  hil_qp_status = d.return_status; hil_qp_iter = d.iter_count;\n"
     src = src[: i + len(_HPIPM_SOLVE)] + hook + src[i + len(_HPIPM_SOLVE):]
-    i = _one(_LOOP, src, "SQP loop")
-    reset = "  hil_qp_status = 0; hil_qp_iter = 0; hil_sqp_iter = 0;\n"
-    loop = _LOOP + ("    if (iter_count >= hil_max_iter) break; /* hil nf patch */\n" if nf else "")
-    src = src[:i] + reset + loop + src[i + len(_LOOP):]
-    i = _one(_COUNTER, src, "SQP counter")
-    src = src[: i + len(_COUNTER)] + "    hil_sqp_iter = iter_count;\n" + src[i + len(_COUNTER):]
-    tail = ("\n/* hil: exported accessors */\n"
-            "void hil_set_max_iter(long long n) { hil_max_iter = n; }\n"
-            "void hil_solver_stats(long long* out) {\n"
-            "  out[0] = hil_qp_status; out[1] = hil_qp_iter; out[2] = hil_sqp_iter; out[3] = hil_max_iter;\n}\n")
+    head = ("/* hil: QP statistics (ecu/codegen_patch.py, patch 2) */\n"
+            "static int hil_qp_status = 0;\nstatic long long hil_qp_iter = 0;\n")
+    tail = ("\n/* hil: exported accessor */\n"
+            "void hil_qp_stats(long long* out) { out[0] = hil_qp_status; out[1] = hil_qp_iter; }\n")
     return head + src + tail
 
 
@@ -150,5 +130,5 @@ def patch_hpipm_persistent_memory(src: str) -> str:
     return src[:start] + helper + body + src[end:]
 
 
-def apply_all(src: str, nf: bool = True) -> str:
-    return patch_stats_and_iterations(patch_hpipm_persistent_memory(patch_hpipm_arg_defaults(src)), nf=nf)
+def apply_all(src: str) -> str:
+    return patch_qp_stats(patch_hpipm_persistent_memory(patch_hpipm_arg_defaults(src)))

@@ -1,8 +1,10 @@
 """The optimal control problems (CasADi, build time only).
 
 One function builds the NLP of any of the three controllers in the stage-wise shape of
-ecu.layout; `sqp_rti_solver` wraps it in the SQP-RTI + HPIPM solver that ecu.codegen
-turns into C, `reference_solver` in IPOPT for the tests.
+ecu.layout; `rti_functions` splits one SQP real-time iteration on it into the preparation
+(linearisation) and feedback (HPIPM QP) phases that ecu.codegen turns into C,
+`sqp_rti_solver` is the same step as CasADi's sqpmethod, `reference_solver` IPOPT, both
+for the tests.
 
 Constraints (paper (7)-(18)):
   hard (bounds): speed (7), steering angle (10) and rate (11), brake torque (13)-(14) on
@@ -145,25 +147,71 @@ def build_nlp(name: str, veh: Vehicle | None = None, tun: Tuning | None = None):
     return dict(w=W, p=P, f=f, g=g, hess_gn=hess_gn, layout=lay, F=F, path=path, residuals=r)
 
 
-def sqp_rti_solver(name: str, veh: Vehicle | None = None, tun: Tuning | None = None, fname: str = "solver"):
-    """The SQP-RTI + HPIPM nlpsol that ecu.codegen generates (perf-probe recipe step 5)."""
+def hpipm_options(lay: L.Layout, tun: Tuning) -> dict:
+    """The HPIPM QP options of one SQP-RTI step: the OCP's stage structure and the tuning."""
+    s = tun.solver
+    tol = float(s["hpipm_tol"])
+    return {
+        "N": lay.N, "nx": [lay.nx] * (lay.N + 1), "nu": [lay.nu] * lay.N + [0],
+        "ng": [0] + [lay.npath] * (lay.N - 1) + [0], "error_on_fail": False,
+        "hpipm": {"mode": s["hpipm_mode"], "iter_max": int(s["hpipm_iter_max"]),
+                  "res_g_max": tol, "res_b_max": tol, "res_d_max": tol, "res_m_max": tol,
+                  "warm_start": 0, **({"mu0": float(s["hpipm_mu0"])} if "hpipm_mu0" in s else {})},
+    }
+
+
+def rti_functions(name: str, veh: Vehicle | None = None, tun: Tuning | None = None):
+    """The SQP real-time iteration split in its two phases (Diehl's RTI), which ecu.codegen
+    generates to C:
+
+    prep(w, p) -> (h, grad, a, lba, uba, lbx, ubx, f): the preparation phase, everything that
+      needs only the linearisation point w and the online data p: the Gauss-Newton Hessian
+      h = 2 J_r' J_r, the cost gradient, the constraint Jacobian a = dg/dw, and the bounds of
+      the step dw (lbg - g(w), ubw - w, ...), f the cost at w. The most expensive function
+      evaluations of a step, done before the tick.
+    qp(h, g, a, lba, uba, lbx, ubx, ...) -> (x = dw, cost, lam_a, lam_x): the feedback phase,
+      HPIPM on the stage-wise QP, after the tick; the measured x_0 enters only as the bounds
+      of the first block of dw (x_0 - w_0 on both sides).
+    cost_gradient(w, p) -> grad: the prep's gradient alone, for a newer p at the tick.
+    One prep + one qp with w_0 = x_0 is exactly one full step of the sqpmethod solver below
+    (no line search), which tests/ecu/test_rti.py checks; the new multipliers are lam_a and
+    lam_x (delta form).
+    """
     tun = tun or load_tuning()
     nlp = build_nlp(name, veh, tun)
     lay = nlp["layout"]
+    W, P = nlp["w"], nlp["p"]
+    jr = ca.jacobian(nlp["residuals"], W)
+    h = 2 * ca.mtimes(jr.T, jr)
+    a = ca.jacobian(nlp["g"], W)
+    lbw, ubw = lay.w_bounds()
+    lbg, ubg = lay.g_bounds()
+    g = nlp["g"]
+    prep = ca.Function("prep", [W, P], [h, ca.gradient(nlp["f"], W), a, lbg - g, ubg - g, lbw - W, ubw - W, nlp["f"]],
+                       ["w", "p"], ["h", "grad", "a", "lba", "uba", "lbx", "ubx", "f"])
+    if tun.solver["expand"]:
+        prep = prep.expand()
+    qp = ca.conic("qp", "hpipm", {"h": h.sparsity(), "a": a.sparsity()}, hpipm_options(lay, tun))
+    # the cost depends on p only through the reference terms, so with a newer snapshot at the tick
+    # the feedback re-evaluates the cost gradient at the prepared point with the tick's p (a few
+    # microseconds) and keeps the prepared linearisation of the dynamics and constraints
+    cost_gradient = ca.Function("cost_gradient", [W, P], [ca.gradient(nlp["f"], W)], ["w", "p"], ["grad"])
+    if tun.solver["expand"]:
+        cost_gradient = cost_gradient.expand()
+    return prep, qp, cost_gradient, nlp
+
+
+def sqp_rti_solver(name: str, veh: Vehicle | None = None, tun: Tuning | None = None, fname: str = "solver"):
+    """The same step as CasADi's sqpmethod (one iteration, full step, HPIPM): the reference
+    rti_functions is checked against in tests/ecu/test_rti.py."""
+    tun = tun or load_tuning()
+    nlp = build_nlp(name, veh, tun)
     s = tun.solver
-    tol = float(s["hpipm_tol"])
     opts = {
-        "qpsol": "hpipm", "max_iter": int(s["sqp_max_iter"]), "max_iter_ls": 0,
+        "qpsol": "hpipm", "max_iter": 1, "max_iter_ls": 0,
         "hess_lag": nlp["hess_gn"], "calc_lam_p": False, "expand": bool(s["expand"]),
         "print_header": False, "print_iteration": False, "print_status": False, "print_time": False,
-        "error_on_fail": False,
-        "qpsol_options": {
-            "N": lay.N, "nx": [lay.nx] * (lay.N + 1), "nu": [lay.nu] * lay.N + [0],
-            "ng": [0] + [lay.npath] * (lay.N - 1) + [0], "error_on_fail": False,
-            "hpipm": {"mode": s["hpipm_mode"], "iter_max": int(s["hpipm_iter_max"]),
-                      "res_g_max": tol, "res_b_max": tol, "res_d_max": tol, "res_m_max": tol,
-                      "warm_start": 0, **({"mu0": float(s["hpipm_mu0"])} if "hpipm_mu0" in s else {})},
-        },
+        "error_on_fail": False, "qpsol_options": hpipm_options(nlp["layout"], tun),
     }
     solver = ca.nlpsol(fname, "sqpmethod", {"x": nlp["w"], "p": nlp["p"], "f": nlp["f"], "g": nlp["g"]}, opts)
     return solver, nlp

@@ -33,7 +33,7 @@ from ecu.worker import Injection, SolverWorker
 
 SEND_DEADLINE_S = 0.010          # a new solution must be ready 10 ms after the tick, else fallback
 SEND_SLOT_S = 0.0025             # commands ready earlier leave at tick + 2.5 ms (a fixed output instant)
-PREFETCH_LEAD_S = 0.0045         # cache warm-up solve this long before the tick (0: off); 3.5-4.5 ms measured best
+PREFETCH_LEAD_S = 0.0045         # the RTI preparation phase (and a cache warm-up QP) this long before the tick (0: off)
 STATE_STALE_S = 0.030            # 3 periods of the 10 ms state frames: FAULT by the 2nd cycle after they stop
 LATE_START_S = 0.001             # a wake-up later than this after the tick is an overrun
 FAULT_BRAKE_RELEASE_NMPS = GATE_BRAKE_RELEASE_NMPS
@@ -309,7 +309,9 @@ class EcuRuntime:
         while not self.stop_requested and (self.max_cycles is None or self.counters.cycles < self.max_cycles):
             if self.prefetch_lead_s > 0:
                 sleep_until(clock.t0 + clock.k * self.period_s - self.prefetch_lead_s)
-                self.worker.prefetch()
+                state, _, scenario = self.inputs.latest()
+                if state is not None and scenario is not None and not self.need_reset:
+                    self.worker.prefetch(state, scenario, self.sent_brake.copy())
             tick = clock.wait_next()
             self.counters.skipped_slots += tick.skipped
             self.cycle(tick.k, tick.tick_s, tick.lateness_s)
@@ -355,7 +357,9 @@ class EcuRuntime:
         c, h = self.counters, self.history
         sent = h.valid("sent_s")
         periods = np.diff(sent) / self.time_dilation if len(sent) > 1 else np.array([])
-        solve = self.worker.solve_times_s[: min(self.worker.solves, len(self.worker.solve_times_s))]   # late ones too
+        n_solves = min(self.worker.solves, len(self.worker.solve_times_s))
+        solve = self.worker.solve_times_s[:n_solves]          # late ones too
+        feedback = self.worker.feedback_times_s[:n_solves]
         return {
             "controller": self.controller.name, "mode": "lockstep" if self.lockstep else "realtime",
             "cycles": c.cycles, "deadline_misses": c.deadline_misses, "overruns": c.overruns,
@@ -375,6 +379,7 @@ class EcuRuntime:
             "latency_parts_ms_p99": {part: _pct(h.valid(part + "_s"), 99) for part in ("to_worker", "worker", "to_send")},
             "solves": self.worker.solves, "solve_ms_p50": _pct(solve, 50), "solve_ms_p99": _pct(solve, 99),
             "solve_ms_max": round(float(np.max(solve)) * 1e3, 4) if len(solve) else None,
+            "feedback_ms_p50": _pct(feedback, 50), "feedback_ms_p99": _pct(feedback, 99),
             "mode_changes": c.mode_changes[:200], "final_mode": messages.ECU_MODES[self.mode],
             "rss_mb": [round(r / 2 ** 20, 2) for r in self.rss], "send_errors": self.send_errors,
             "input_errors": self.errors, "rt": self.rt_notes, "warm_up_solve_ms": getattr(self, "warm_up_solve_ms", None),

@@ -61,15 +61,17 @@ class SolverWorker:
         # thread with a feasible command as soon as the C call returns, before the plan and the
         # warm start are built, so the runtime can hand it to the bus without a thread hand-over
         self.deliver = deliver
-        # wall time of every finished C solve, late ones included (fixed size: no growth)
+        # wall time of every finished C solve (preparation + feedback) and of its feedback
+        # phase alone (the part after the tick), late ones included (fixed size: no growth)
         self.solve_times_s = np.full(history, np.nan)
+        self.feedback_times_s = np.full(history, np.nan)
         self.solves = 0
         self.injection = injection or Injection()
         self._cv = threading.Condition()
         self._job = None          # (job id, state, scenario, reset, issued_brake_nm)
         self._outcome = None
         self.busy = False
-        self._prefetch = False
+        self._prefetch = None     # (state, scenario, issued_brake_nm) to prepare on
         self._stop = False
         self._thread = threading.Thread(target=self._run, name="ecu-solver", daemon=True)
         self._thread.start()
@@ -84,12 +86,12 @@ class SolverWorker:
             self._cv.notify_all()
             return True
 
-    def prefetch(self) -> None:
-        """Ask for a cache warm-up solve (ecu.controller.Controller.prefetch) while idle; a job
-        posted meanwhile runs right after it."""
+    def prefetch(self, state, scenario, issued_brake_nm=None) -> None:
+        """Ask for the preparation phase on the latest snapshot (ecu.controller.Controller.prefetch:
+        linearisation and a cache warm-up QP) while idle; a job posted meanwhile runs right after it."""
         with self._cv:
             if not self.busy:
-                self._prefetch = True
+                self._prefetch = (state, scenario, issued_brake_nm)
                 self._cv.notify_all()
 
     def wait(self, job: int, deadline_s: float, clock=time.monotonic):
@@ -111,6 +113,15 @@ class SolverWorker:
             self._stop = True
             self._cv.notify_all()
         self._thread.join(1.0)
+
+    def _prepare(self, state, scenario, issued_brake_nm):
+        ctrl = self.controller
+        if issued_brake_nm is not None:
+            ctrl.note_issued(issued_brake_nm)
+        try:
+            ctrl.prefetch(state, scenario)
+        except ValueError:
+            pass                             # a non-finite snapshot: the tick's solve refuses it and says why
 
     def _solve(self, job, state, scenario, reset, issued_brake_nm, deliver=None) -> Outcome:
         started = time.monotonic()
@@ -142,21 +153,22 @@ class SolverWorker:
             ctrl.command(1)                    # the step that goes out now becomes the Tb_cal memory
         if result is not None:
             self.solve_times_s[self.solves % len(self.solve_times_s)] = result.solve_time_s
+            self.feedback_times_s[self.solves % len(self.feedback_times_s)] = result.feedback_time_s
             self.solves += 1
         return Outcome(job, result, plan, error, injected_failure, injected_delay, started, ready, time.monotonic(), sent)
 
     def _run(self):
         while True:
             with self._cv:
-                while self._job is None and not self._prefetch and not self._stop:
+                while self._job is None and self._prefetch is None and not self._stop:
                     self._cv.wait()
                 if self._stop:
                     return
                 job, self._job = self._job, None
-                prefetch, self._prefetch = self._prefetch, False
+                prefetch, self._prefetch = self._prefetch, None
             if job is None:
-                if prefetch:
-                    self.controller.prefetch()
+                if prefetch is not None:
+                    self._prepare(*prefetch)
                 continue
             outcome = self._solve(*job, deliver=self.deliver)
             with self._cv:

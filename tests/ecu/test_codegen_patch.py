@@ -21,7 +21,7 @@ def test_fix_applies_to_freshly_generated_c(tmp_path):
     assert m, "the HPIPM argument default call is not right before the first mu0 assignment"
     assert m.group(1) == "0"  # speed_abs, as configured (enum hpipm_mode SPEED_ABS = 0)
     assert src.count("d_ocp_qp_ipm_arg_set_default(") == 1
-    assert "hil_solver_stats" in src and "hil nf patch" in src
+    assert "hil_qp_stats" in src and src.count("hil_qp_status = d.return_status;") == 1
 
 
 def test_cached_planar_build_is_patched(controllers):

@@ -94,7 +94,7 @@ def _reference_solution(ctrl):
     from ecu.ocp import reference_solver
     solver, _ = reference_solver(ctrl.name)
     c = ctrl._c
-    sol = solver(x0=c.x0, p=c.p, lbx=c.lbx, ubx=c.ubx, lbg=c.lbg, ubg=c.ubg)
+    sol = solver(x0=c.w0, p=c.p, lbx=c.lbx, ubx=c.ubx, lbg=c.lbg, ubg=c.ubg)
     assert solver.stats()["success"], solver.stats()["return_status"]
     return np.array(sol["x"]).ravel()
 

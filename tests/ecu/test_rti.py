@@ -1,0 +1,96 @@
+"""The SQP real-time iteration split into its preparation (C `prep`) and feedback (C `qp`)
+phases (ecu.ocp.rti_functions, ecu.controller):
+- on one snapshot, prepare + feedback is exactly one step of CasADi's sqpmethod (interpreted),
+  cycle after cycle of a closed loop against the plant model;
+- each call of a generated function writes its own answer (the generated QP uses the caller's
+  pointer arrays as scratch and once overwrote our bound output pointers, so from the second
+  call on the step went elsewhere: the closed-loop test caught it);
+- feedback on a newer snapshot than the preparation's: the plan starts at the new x_0, the
+  cost gradient is the one with the new snapshot's reference, and the step satisfies the
+  dynamics as linearised in the preparation."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from ecu_cases import scenario, state
+
+
+@pytest.mark.parametrize("name", ["planar", "nl-bicycle"])
+def test_prepare_plus_feedback_is_one_sqpmethod_step_over_a_closed_loop(controllers, name):
+    pytest.importorskip("casadi")
+    from ecu.ocp import sqp_rti_solver
+    from tools.closed_loop import _load_plant
+    ctrl, (solver, _) = controllers[name], sqp_rti_solver(name)
+    sim, info = _load_plant("nominal")
+    ctrl.reset()
+    c = ctrl._c
+    for k in range(12):
+        st = sim.measurement(k)
+        res = ctrl.solve(st, info)
+        assert res.ok
+        ref = solver(x0=c.w0, p=c.p, lbx=c.lbx, ubx=c.ubx, lbg=c.lbg, ubg=c.ubg)
+        np.testing.assert_allclose(c.x, np.array(ref["x"]).ravel(), rtol=0, atol=1e-9)
+        angle, tb = ctrl.command(1)
+        sim.set_command(angle, tb)
+        for _ in range(35):
+            sim.step()
+
+
+def test_each_qp_call_writes_its_own_answer(controllers):
+    """Problems A, B, A: the answers to A agree, and B's differs (the bound output pointers
+    survive each call)."""
+    ctrl = controllers["planar"]
+    ctrl.reset()
+    ctrl.solve(state(), scenario())
+    c = ctrl._c
+    outs = []
+    for st in (state(vx=24.0, y=0.3), state(vx=26.0, y=-0.4, r=0.05), state(vx=24.0, y=0.3)):
+        ctrl.prepare(st, scenario())
+        c.dlbx[:15] = c.dubx[:15] = 0.0
+        rc, status, _, _ = c.run_qp()
+        assert rc == 0 and status == 0
+        outs.append(c.dw.copy())
+    np.testing.assert_array_equal(outs[0], outs[2])
+    assert np.max(np.abs(outs[0] - outs[1])) > 1e-3
+
+
+def test_feedback_on_a_newer_snapshot(controllers):
+    ctrl = controllers["planar"]
+    lay, c = ctrl.layout, ctrl._c
+    sc = scenario()
+    ctrl.reset()
+    ctrl.solve(state(x=70.0), sc)
+    older = state(x=70.0 + 24.8 * 0.035, y=0.05, r=0.01)
+    newer = dataclasses.replace(older, x_m=older.x_m + 0.25, y_m=0.06, yaw_rate_radps=0.012, vx_mps=24.9)
+    ctrl.prepare(older, sc)
+    w_lin, grad_prep = c.w0.copy(), c.grad.copy()
+    raw = ctrl.solve_c(newer, sc)
+    # the cost (the reference along the horizon) is the tick's: its gradient re-evaluated with the tick's p
+    np.testing.assert_allclose(c.p_tick, ctrl.parameters(newer, sc), rtol=1e-12, atol=1e-12)
+    import casadi as ca
+    from ecu.ocp import rti_functions
+    prep, _, cost_gradient, _ = rti_functions("planar")
+    np.testing.assert_allclose(c.grad, np.array(cost_gradient(w_lin, c.p_tick)).ravel(), rtol=1e-10, atol=1e-10)
+    assert np.max(np.abs(c.grad - grad_prep)) > 1e-3
+    command = ctrl.first_command(raw)
+    res = ctrl.finish(raw)
+    assert res.ok and command is not None
+    np.testing.assert_allclose(c.x[:lay.nx], ctrl.measured_x0(newer), atol=1e-6)   # the plan starts at the tick's state (IPM tolerance)
+    assert not np.allclose(w_lin[:lay.nx], c.x[:lay.nx])
+    i = lay.x_index(1)
+    assert command[0] == pytest.approx(c.x[i + 6])
+    # the step satisfies the dynamics linearised at the preparation's point: A dw within the prepared bounds
+    a = np.array(ca.DM(prep.sparsity_out(2), c.a).full())
+    eq = np.isclose(c.lba, c.uba)
+    np.testing.assert_allclose((a @ c.dw)[eq], c.lba[eq], atol=1e-6)
+    # and on the same snapshot in both phases the result is the one-shot solve's
+    warm = ctrl._warm.copy()
+    ctrl.prepare(newer, sc)
+    split = ctrl.finish(ctrl.solve_c(newer, sc))
+    x_split = c.x.copy()
+    ctrl._warm = warm
+    one_shot = ctrl.solve(newer, sc)
+    assert split.ok and one_shot.ok
+    np.testing.assert_array_equal(c.x, x_split)
