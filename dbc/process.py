@@ -6,11 +6,15 @@ import os
 import signal
 import threading
 
-# SCHED_FIFO priorities where permitted: the ECU above the plant above the loopback bus server
-# (all sleep-driven; a real-time bus should not delay or mis-stamp frames under load either)
+# SCHED_FIFO priorities where permitted (all sleep-driven): the ECU (scheduler 50, solver 49,
+# receive 48, ecu/rt.py), then the loopback bus server, then the plant. The server stands in for
+# bus hardware, which neither waits for the plant nor delays a frame while the plant computes;
+# it time-stamps the frames of the trace. Below the plant (40) its queueing showed in the
+# command rhythm on the bus: `hil timing-bench`, 5 runs per set, period p99 deviation on the
+# bus 0.78 / 0.56 ms (medians of two sets) at 40 against 0.23 / 0.59 ms at 47.
 RT_PRIORITY_ECU = 50
+RT_PRIORITY_BUS = 47
 RT_PRIORITY_PLANT = 45
-RT_PRIORITY_BUS = 40
 
 
 def thread_ids() -> list[int]:
