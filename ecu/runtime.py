@@ -1,11 +1,14 @@
 """`ecu run`: the NMPC as an ECU runs it, on the bus, in a strict 35 ms cycle.
 
 Per cycle k (tick = t0 + k * 35 ms on CLOCK_MONOTONIC):
+  0. 4.5 ms before the tick the worker runs the preparation phase of the RTI step on the
+     latest snapshot (ecu.controller.Controller.prefetch);
   1. take the latest consistent, valid vehicle-state snapshot and the scenario;
   2. stale or invalid inputs -> FAULT: safe commands (brakes released with a ramp,
      steering held); INIT until the first valid inputs;
-  3. otherwise post the solve to the worker and wait for it until the send deadline;
-     a feasible, finite result is sent (ACTIVE); a late one is a deadline miss and an
+  3. otherwise post the feedback phase to the worker, which sends a feasible, finite
+     command itself at the send slot or the moment it is ready (ACTIVE), and wait for its
+     outcome until the send deadline; a late one is a deadline miss and an
      infeasible one a solver failure: either way the next step of the last feasible
      plan goes out on time (FALLBACK);
   4. command frames, then ECU_STATUS / ECU_COUNTERS / ECU_TIMING / ECU_REF.

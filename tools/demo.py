@@ -8,7 +8,7 @@ from pathlib import Path
 from dbc.bus import BusSpecError
 
 REPORT_KEYS = ("cycles", "deadline_misses", "fallback_cycles", "period_ms_mean", "period_ms_p99_dev", "period_ms_max_gap",
-               "latency_ms_p99", "input_age_ms_p99", "solve_ms_p50", "solve_ms_p99", "solve_ms_max",
+               "latency_ms_p99", "input_age_ms_p99", "solve_ms_p50", "solve_ms_p99", "solve_ms_max", "feedback_ms_p99",
                "dtc_m", "collision", "overshoot_pct", "y_rms_m", "settling_s", "rise_s")
 
 
@@ -48,6 +48,7 @@ def demo(bus="auto", scenario="nominal", controller="planar", out_dir="out/demo"
         "latency_ms_p99": ecu["latency_ms_p99"], "input_age_ms_p99": ecu["input_age_ms_p99"],
         "lateness_ms_p99": ecu["lateness_ms_p99"],
         "solve_ms_p50": ecu["solve_ms_p50"], "solve_ms_p99": ecu["solve_ms_p99"], "solve_ms_max": ecu["solve_ms_max"],
+        "feedback_ms_p50": ecu["feedback_ms_p50"], "feedback_ms_p99": ecu["feedback_ms_p99"],
         "dtc_m": analysis.get("dtc_m"), "collision": analysis.get("collision"),
         "overshoot_pct": analysis.get("overshoot_pct"), "y_rms_m": analysis.get("y_rms_m"),
         "settling_s": analysis.get("settling_s"), "rise_s": analysis.get("rise_s"),
@@ -73,7 +74,7 @@ def main(args) -> int:
   cycles {report['cycles']}, deadline misses {report['deadline_misses']}, fallback cycles {report['fallback_cycles']}, overruns {report['overruns']}
   command period {report['period_ms_mean']:.3f} ms mean, p99 deviation {report['period_ms_p99_dev']:.3f} ms, max gap {report['period_ms_max_gap']:.2f} ms
   latency tick->command p99 {report['latency_ms_p99']:.3f} ms, input age p99 {report['input_age_ms_p99']:.2f} ms
-  solve time p50 {report['solve_ms_p50']:.3f} ms, p99 {report['solve_ms_p99']:.3f} ms, max {report['solve_ms_max']:.3f} ms
+  solve time p50 {report['solve_ms_p50']:.3f} ms, p99 {report['solve_ms_p99']:.3f} ms, max {report['solve_ms_max']:.3f} ms (preparation + feedback); feedback after the tick p50 {report['feedback_ms_p50']:.3f} ms, p99 {report['feedback_ms_p99']:.3f} ms
   scheduling: {report['rt']['sched']}
   trace {report['trace']} (candump -L), truth {report['truth']}, plots {report['plots']}/""")
     return 0

@@ -21,7 +21,8 @@ from dbc.limits import ECU_CYCLE_S
 # the ECU issue's targets (this machine, loopback bus, nominal scenario, real time)
 TARGETS = {"deadline_misses": 0, "period_ms_mean_dev": 0.35, "period_ms_p99_dev": 1.0, "latency_ms_p99": 3.0}
 FIGURES = ("deadline_misses", "period_ms_mean", "period_ms_p99_dev", "ecu_period_ms_p99_dev", "latency_ms_p50",
-           "latency_ms_p99", "input_age_ms_p99", "solve_ms_p50", "solve_ms_p99", "lateness_ms_p99", "dtc_m")
+           "latency_ms_p99", "input_age_ms_p99", "solve_ms_p50", "solve_ms_p99", "feedback_ms_p50", "feedback_ms_p99",
+           "lateness_ms_p99", "dtc_m")
 
 
 def one_run(out_dir: Path, scenario: str, controller: str, bus: str) -> dict:
@@ -33,7 +34,8 @@ def one_run(out_dir: Path, scenario: str, controller: str, bus: str) -> dict:
             "ecu_period_ms_p99_dev": ecu["period_ms_p99_dev"],          # at the ECU's hand-over to the bus
             "latency_ms_p50": ecu["latency_ms_p50"], "latency_ms_p99": ecu["latency_ms_p99"],
             "input_age_ms_p99": ecu["input_age_ms_p99"], "solve_ms_p50": ecu["solve_ms_p50"],
-            "solve_ms_p99": ecu["solve_ms_p99"], "lateness_ms_p99": ecu["lateness_ms_p99"],
+            "solve_ms_p99": ecu["solve_ms_p99"], "feedback_ms_p50": ecu["feedback_ms_p50"],
+            "feedback_ms_p99": ecu["feedback_ms_p99"], "lateness_ms_p99": ecu["lateness_ms_p99"],
             "latency_parts_ms_p99": ecu["latency_parts_ms_p99"], "dtc_m": report["dtc_m"],
             "collision": report["collision"]}
 
