@@ -7,10 +7,6 @@ from pathlib import Path
 
 from dbc.bus import BusSpecError
 
-REPORT_KEYS = ("cycles", "deadline_misses", "fallback_cycles", "period_ms_mean", "period_ms_p99_dev", "period_ms_max_gap",
-               "latency_ms_p99", "input_age_ms_p99", "solve_ms_p50", "solve_ms_p99", "solve_ms_max", "feedback_ms_p99",
-               "dtc_m", "collision", "overshoot_pct", "y_rms_m", "settling_s", "rise_s")
-
 
 def pick_bus() -> str:
     """vcan0 if usable; else bring it up where this kernel and user can; else the loopback bus."""
