@@ -37,13 +37,14 @@ def run(controller_name: str, scenario: str = "nominal", json: bool = True,
     ctrl = controller or Controller.load(controller_name, build_if_missing=True, progress=True)
     ctrl.warm_up()          # as the ECU does before its first cycle (ecu/runtime.py)
     n_steps = int(round(info.duration_s / limits.ECU_CYCLE_S))
-    t_solve, iters, qp_iters, slack = [], [], [], []
+    t_solve, t_feedback, iters, qp_iters, slack = [], [], [], [], []
     log = {k: [] for k in ("t", "x", "y", "psi", "vx", "delta", "delta_cmd", "tb_cmd", "tb", "ay", "vy")}
     infeasible, since_ok = 0, 0
     for k in range(n_steps):
         st = sim.measurement(k)
         res = ctrl.solve(st, info)
         t_solve.append(res.solve_time_s)
+        t_feedback.append(res.feedback_time_s)
         iters.append(res.iterations)
         qp_iters.append(res.qp_iterations)
         if res.ok:
@@ -74,7 +75,9 @@ def run(controller_name: str, scenario: str = "nominal", json: bool = True,
     ts = np.array(t_solve) * 1e3
     out = dict(controller=controller_name, scenario=scenario, plant="plant.vehicle", solves=len(ts),
                solve_ms_p50=float(np.percentile(ts, 50)), solve_ms_p99=float(np.percentile(ts, 99)),
-               solve_ms_max=float(ts.max()), iterations_max=int(max(iters)),
+               solve_ms_max=float(ts.max()),
+               feedback_ms_p50=float(np.percentile(np.array(t_feedback) * 1e3, 50)),
+               feedback_ms_p99=float(np.percentile(np.array(t_feedback) * 1e3, 99)), iterations_max=int(max(iters)),
                qp_iterations_p50=float(np.median(qp_iters)), qp_iterations_max=int(max(qp_iters)),
                infeasible=infeasible, max_slack=float(max(slack) if slack else 0.0),
                dtc_m=dtc["dtc_m"], collision=bool(collision), overshoot_pct=overshoot,

@@ -66,7 +66,7 @@ def test_noise_is_seeded_and_off_by_default(make_sim):
         sim = make_sim(seed=seed, noise=True)
         sim.advance(0.2)
         return sim, sim.measurement()
-    (s1, m1), (s2, m2), (s3, m3) = run(7), run(7), run(8)
+    (s1, m1), (_, m2), (_, m3) = run(7), run(7), run(8)
     assert m1 == m2                     # same seed, same noise and bias
     assert m1 != m3
     truth = s1.truth_row()

@@ -88,7 +88,6 @@ def build(duration_s=6.0, with_scenario=True, start_s=0.0, lateral_gain=1.0) -> 
     cmds = [(k, t) for k, t in cmd_times(duration_s) if t >= start_s]
     for k, t in cmds:
         tick = TICK_OFFSET_S + k * 0.035
-        ix = min(int(tick / 0.010), len(ts) - 1)
         rwa = float(vehicle(np.array([tick]), info, lateral_gain)[3][0]) * 2.7 / SPEED
         cf = command_frames(packer, Command(k, rwa, (400.0, 0.0, 120.0, 0.0)))
         mode = 0 if k < 3 else (2 if k in (50, 51) else 1)
