@@ -5,7 +5,7 @@ import json
 import sys
 
 from dbc.process import RT_PRIORITY_ECU
-from ecu.runtime import PREFETCH_LEAD_S, SEND_DEADLINE_S, SEND_SLOT_S
+from ecu.runtime import PREFETCH_LEAD_S, SEND_DEADLINE_S, SEND_SLOT_S, SPECULATE_LEAD_S
 
 DESCRIPTION = """Integrated NMPC ECU (steering + four-wheel differential braking), 35 ms cycle.
 
@@ -32,8 +32,11 @@ def build_parser():
     p.add_argument("--time-dilation", type=float, default=1.0, metavar="F",
                    help="stretch the cycle to F x 35 ms of wall time (emulated machines); the plant needs the same F")
     p.add_argument("--prefetch-lead-ms", type=float, default=PREFETCH_LEAD_S * 1e3,
-                   help="the RTI preparation phase (linearisation on the latest snapshot, a cache warm-up QP) "
+                   help="the RTI preparation phase (linearisation on the latest snapshot) "
                         "this long before each tick (0: off, both phases after the tick)")
+    p.add_argument("--speculate-lead-ms", type=float, default=SPECULATE_LEAD_S * 1e3,
+                   help="the feedback phase this long before each tick on the latest snapshot, kept if no newer one "
+                        "arrives by the tick (0: off; at most the prefetch lead)")
     p.add_argument("--rt-priority", type=int, default=RT_PRIORITY_ECU, help="SCHED_FIFO priority where permitted (0: do not ask)")
     p.add_argument("--cpu", type=int, action="append", default=None, help="pin to this CPU (repeatable)")
     g = p.add_argument_group("fault injection (test hooks on the real path)")

@@ -88,6 +88,7 @@ class Controller:
 
     def __init__(self, name: str, so_path: Path):
         self.name = name
+        self.speculation_hits = 0    # feedbacks answered by speculate() (counted over the life of the object)
         self.layout = L.layout(name)
         self.vehicle = calibration.load_vehicle()
         self.tuning = calibration.load_tuning()
@@ -135,7 +136,8 @@ class Controller:
         self._warm = None            # w of the last solve, the warm start of the next
         self._prepared = False       # prepare() has linearised for the next feedback
         self._prep_time_s = 0.0
-        self._prep_inputs = None     # (state, scenario) the preparation used
+        self._grad_inputs = (None, None)   # (state, scenario) whose reference c.grad holds
+        self._speculation = None     # (state, scenario, issued brake, raw) of speculate()
         self._plan_x = None
         self._plan_u = None
         self._issued_tb = None       # brake torques of the last command issued (Tb_cal memory)
@@ -200,19 +202,31 @@ class Controller:
         rc, dt = c.run_prep()
         self._prep_time_s = dt
         self._prepared = rc == 0
-        self._prep_inputs = (state, scenario)
+        self._grad_inputs = (state, scenario)      # whose p the cost gradient in c.grad has
+        self._speculation = None
 
-    def prefetch(self, state: VehicleState, scenario: ScenarioInfo) -> None:
-        """prepare() from the latest snapshot, then one throw-away QP on it: between two 35 ms
-        ticks other processes evict the solver's code and data from the caches, which made a
-        solve in the ECU twice as slow as back to back. The QP reads only the prep's outputs,
-        and the feedback overwrites every buffer it writes."""
+    def prefetch(self, state: VehicleState, scenario: ScenarioInfo, warm_qp: bool = True) -> None:
+        """prepare() from the latest snapshot; with warm_qp, one throw-away QP on it as well:
+        between two 35 ms ticks other processes evict the solver's code and data from the
+        caches, which made a solve in the ECU twice as slow as back to back (speculate() does
+        this job closer to the tick, and keeps its answer when it is still the right one)."""
         self.prepare(state, scenario)
-        if self._prepared:
+        if self._prepared and warm_qp:
             c, nx = self._c, self.layout.nx
             c.dlbx[:nx] = 0.0
             c.dubx[:nx] = 0.0
             c.run_qp()
+
+    def speculate(self, state: VehicleState, scenario: ScenarioInfo) -> None:
+        """The feedback phase ahead of the tick on the latest snapshot. If that is still the
+        latest snapshot at the tick (and the issued brake command the same), solve_c() returns
+        this answer instead of solving again: the same inputs give the same step, so the
+        command is the one a solve after the tick would give, only sooner. Otherwise the
+        feedback runs again at the tick, on caches this run has just warmed."""
+        if not self._prepared:
+            return
+        raw = self._feedback(state, scenario)
+        self._speculation = (state, scenario, None if self._issued_tb is None else self._issued_tb.copy(), raw)
 
     def solve(self, state: VehicleState, scenario: ScenarioInfo) -> SolveResult:
         """Both phases on one snapshot: one full SQP step, as CasADi's sqpmethod would take."""
@@ -221,27 +235,36 @@ class Controller:
 
     def solve_c(self, state: VehicleState, scenario: ScenarioInfo) -> tuple:
         """Feedback phase (at the tick): x_0 of this snapshot pins the first block of the step,
-        HPIPM solves the prepared QP (prepares first if nothing is prepared). Returns (rc, qp
-        status, qp iterations, SQP iterations, prep + feedback time, feedback time)."""
-        c, nx = self._c, self.layout.nx
+        HPIPM solves the prepared QP (prepares first if nothing is prepared; returns the
+        speculation's answer if it was for this snapshot). Returns (rc, qp status, qp
+        iterations, SQP iterations, prep + feedback time, feedback time)."""
+        spec, self._speculation = self._speculation, None
+        if (spec is not None and self._prepared and spec[0] is state and spec[1] is scenario
+                and (spec[2] is None) == (self._issued_tb is None)
+                and (spec[2] is None or np.array_equal(spec[2], self._issued_tb))):
+            self._prepared = False
+            self.speculation_hits += 1
+            return spec[3]
         if not self._prepared:
             self.prepare(state, scenario)
             if not self._prepared:
                 return 10, 0, 0, 1, self._prep_time_s, 0.0     # prep failed: no QP on its outputs
-            x0 = c.x0
-        else:
-            x0 = self._load_inputs(state, scenario, with_parameters=False)
-            if state is not self._prep_inputs[0] or scenario is not self._prep_inputs[1]:
-                # a newer snapshot than the preparation's: its reference in the cost, exactly (the
-                # cost is the only place p enters besides the prepared dynamics and constraints)
-                if c.cost_gradient():
-                    raise RuntimeError("cost_gradient() failed")
-        prep_s = self._prep_time_s
         self._prepared = False
+        return self._feedback(state, scenario)
+
+    def _feedback(self, state: VehicleState, scenario: ScenarioInfo) -> tuple:
+        c, nx = self._c, self.layout.nx
+        x0 = self._load_inputs(state, scenario, with_parameters=False)
+        if state is not self._grad_inputs[0] or scenario is not self._grad_inputs[1]:
+            # a newer snapshot than the preparation's: its reference in the cost, exactly (the
+            # cost is the only place p enters besides the prepared dynamics and constraints)
+            if c.cost_gradient():
+                raise RuntimeError("cost_gradient() failed")
+            self._grad_inputs = (state, scenario)
         np.subtract(x0, c.w0[:nx], out=c.dlbx[:nx])
         c.dubx[:nx] = c.dlbx[:nx]
         rc, qp_status, qp_iter, dt = c.run_qp()
-        return rc, qp_status, qp_iter, 1, prep_s + dt, dt
+        return rc, qp_status, qp_iter, 1, self._prep_time_s + dt, dt
 
     def first_command(self, raw: tuple):
         """(road_wheel_angle_cmd_rad, brake torques [N m] array) of step 1 of the QP solve_c()

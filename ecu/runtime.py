@@ -2,7 +2,9 @@
 
 Per cycle k (tick = t0 + k * 35 ms on CLOCK_MONOTONIC):
   0. 4.5 ms before the tick the worker runs the preparation phase of the RTI step on the
-     latest snapshot (ecu.controller.Controller.prefetch);
+     latest snapshot (ecu.controller.Controller.prefetch), 2 ms before it the feedback phase
+     on the then latest snapshot (Controller.speculate), whose answer the tick keeps if no
+     newer snapshot has come in (the same inputs give the same step);
   1. take the latest consistent, valid vehicle-state snapshot and the scenario;
   2. stale or invalid inputs -> FAULT: safe commands (brakes released with a ramp,
      steering held); INIT until the first valid inputs;
@@ -36,7 +38,8 @@ from ecu.worker import Injection, SolverWorker
 
 SEND_DEADLINE_S = 0.010          # a new solution must be ready 10 ms after the tick, else fallback
 SEND_SLOT_S = 0.0025             # commands ready earlier leave at tick + 2.5 ms (a fixed output instant)
-PREFETCH_LEAD_S = 0.0045         # the RTI preparation phase (and a cache warm-up QP) this long before the tick (0: off)
+PREFETCH_LEAD_S = 0.0045         # the RTI preparation phase this long before the tick (0: off, both phases after it)
+SPECULATE_LEAD_S = 0.002         # the feedback phase ahead on the latest snapshot, kept if still the latest at the tick (0: off)
 STATE_STALE_S = 0.030            # 3 periods of the 10 ms state frames: FAULT by the 2nd cycle after they stop
 LATE_START_S = 0.001             # a wake-up later than this after the tick is an overrun
 FAULT_BRAKE_RELEASE_NMPS = GATE_BRAKE_RELEASE_NMPS
@@ -100,7 +103,7 @@ def _pct(values, q):
 
 class EcuRuntime:
     def __init__(self, bus, controller, lockstep=False, injection=None, send_deadline_s=SEND_DEADLINE_S, send_slot_s=SEND_SLOT_S,
-                 prefetch_lead_s=PREFETCH_LEAD_S,
+                 prefetch_lead_s=PREFETCH_LEAD_S, speculate_lead_s=SPECULATE_LEAD_S,
                  stale_s=STATE_STALE_S, max_cycles=None, time_dilation=1.0):
         self.bus = bus
         self.controller = controller
@@ -110,6 +113,7 @@ class EcuRuntime:
         self.send_deadline_s = send_deadline_s * time_dilation
         self.send_slot_s = min(send_slot_s, send_deadline_s) * time_dilation
         self.prefetch_lead_s = prefetch_lead_s * time_dilation
+        self.speculate_lead_s = min(speculate_lead_s, prefetch_lead_s) * time_dilation
         self.stale_s = stale_s * time_dilation
         self.late_start_s = LATE_START_S * time_dilation
         self.max_cycles = max_cycles
@@ -310,11 +314,17 @@ class EcuRuntime:
         clock = CycleClock(self.period_s)
         clock.start()
         while not self.stop_requested and (self.max_cycles is None or self.counters.cycles < self.max_cycles):
+            next_tick = clock.t0 + clock.k * self.period_s
             if self.prefetch_lead_s > 0:
-                sleep_until(clock.t0 + clock.k * self.period_s - self.prefetch_lead_s)
+                sleep_until(next_tick - self.prefetch_lead_s)
                 state, _, scenario = self.inputs.latest()
                 if state is not None and scenario is not None and not self.need_reset:
-                    self.worker.prefetch(state, scenario, self.sent_brake.copy())
+                    self.worker.prefetch(state, scenario, self.sent_brake.copy(), warm_qp=self.speculate_lead_s <= 0)
+                if self.speculate_lead_s > 0:
+                    sleep_until(next_tick - self.speculate_lead_s)
+                    state, _, scenario = self.inputs.latest()
+                    if state is not None and scenario is not None and not self.need_reset:
+                        self.worker.speculate(state, scenario, self.sent_brake.copy())
             tick = clock.wait_next()
             self.counters.skipped_slots += tick.skipped
             self.cycle(tick.k, tick.tick_s, tick.lateness_s)
@@ -383,6 +393,7 @@ class EcuRuntime:
             "solves": self.worker.solves, "solve_ms_p50": _pct(solve, 50), "solve_ms_p99": _pct(solve, 99),
             "solve_ms_max": round(float(np.max(solve)) * 1e3, 4) if len(solve) else None,
             "feedback_ms_p50": _pct(feedback, 50), "feedback_ms_p99": _pct(feedback, 99),
+            "speculation_hits": self.controller.speculation_hits,
             "mode_changes": c.mode_changes[:200], "final_mode": messages.ECU_MODES[self.mode],
             "rss_mb": [round(r / 2 ** 20, 2) for r in self.rss], "send_errors": self.send_errors,
             "input_errors": self.errors, "rt": self.rt_notes, "warm_up_solve_ms": getattr(self, "warm_up_solve_ms", None),
@@ -412,7 +423,7 @@ def main(args) -> int:
                           fail_every=args.inject_failure_every, start=args.inject_start, count=args.inject_count)
     runtime = EcuRuntime(bus, controller, lockstep=args.lockstep, injection=injection,
                          send_deadline_s=args.send_deadline_ms / 1e3, send_slot_s=args.send_slot_ms / 1e3,
-                         prefetch_lead_s=args.prefetch_lead_ms / 1e3,
+                         prefetch_lead_s=args.prefetch_lead_ms / 1e3, speculate_lead_s=args.speculate_lead_ms / 1e3,
                          max_cycles=args.cycles,
                          time_dilation=args.time_dilation)
 

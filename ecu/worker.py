@@ -71,7 +71,7 @@ class SolverWorker:
         self._job = None          # (job id, state, scenario, reset, issued_brake_nm)
         self._outcome = None
         self.busy = False
-        self._prefetch = None     # (state, scenario, issued_brake_nm) to prepare on
+        self._prefetch = None     # (kind, state, scenario, issued_brake_nm, warm_qp): work ahead of the tick
         self._stop = False
         self._thread = threading.Thread(target=self._run, name="ecu-solver", daemon=True)
         self._thread.start()
@@ -86,12 +86,19 @@ class SolverWorker:
             self._cv.notify_all()
             return True
 
-    def prefetch(self, state, scenario, issued_brake_nm=None) -> None:
-        """Ask for the preparation phase on the latest snapshot (ecu.controller.Controller.prefetch:
-        linearisation and a cache warm-up QP) while idle; a job posted meanwhile runs right after it."""
+    def prefetch(self, state, scenario, issued_brake_nm=None, warm_qp: bool = True) -> None:
+        """Ask for the preparation phase on the latest snapshot (ecu.controller.Controller.prefetch)
+        while idle; a job posted meanwhile runs right after it."""
+        self._ahead(("prefetch", state, scenario, issued_brake_nm, warm_qp))
+
+    def speculate(self, state, scenario, issued_brake_nm=None) -> None:
+        """Ask for the feedback phase ahead of the tick (ecu.controller.Controller.speculate)."""
+        self._ahead(("speculate", state, scenario, issued_brake_nm, False))
+
+    def _ahead(self, request) -> None:
         with self._cv:
             if not self.busy:
-                self._prefetch = (state, scenario, issued_brake_nm)
+                self._prefetch = request
                 self._cv.notify_all()
 
     def wait(self, job: int, deadline_s: float, clock=time.monotonic):
@@ -114,12 +121,15 @@ class SolverWorker:
             self._cv.notify_all()
         self._thread.join(1.0)
 
-    def _prepare(self, state, scenario, issued_brake_nm):
+    def _prepare(self, kind, state, scenario, issued_brake_nm, warm_qp):
         ctrl = self.controller
         if issued_brake_nm is not None:
             ctrl.note_issued(issued_brake_nm)
         try:
-            ctrl.prefetch(state, scenario)
+            if kind == "prefetch":
+                ctrl.prefetch(state, scenario, warm_qp=warm_qp)
+            else:
+                ctrl.speculate(state, scenario)
         except ValueError:
             pass                             # a non-finite snapshot: the tick's solve refuses it and says why
 

@@ -65,6 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default="nominal")
     p.add_argument("--controller", default="planar")
     p.add_argument("-o", "--output", default="out/timing", metavar="DIR")
+    p.add_argument("--ecu-arg", action="append", metavar="ARG",
+                   help="pass ARG to `ecu run` (repeatable), e.g. --ecu-arg=--speculate-lead-ms=0")
     p.add_argument("--json", action="store_true")
 
     p = sub.add_parser("dbc-report", help="DBC messages, cycle times, bus load at 500 kbit/s")

@@ -20,7 +20,7 @@ def pick_bus() -> str:
     return chosen
 
 
-def demo(bus="auto", scenario="nominal", controller="planar", out_dir="out/demo", lockstep=False) -> dict:
+def demo(bus="auto", scenario="nominal", controller="planar", out_dir="out/demo", lockstep=False, ecu_args=()) -> dict:
     from ecu import codegen
     from tools.analyze import analyze
     from tools.session import run_session
@@ -30,7 +30,7 @@ def demo(bus="auto", scenario="nominal", controller="planar", out_dir="out/demo"
     print(f"hil demo: building the {controller} solver if missing ...", file=sys.stderr, flush=True)
     codegen.build(controller, progress=True)
     print(f"hil demo: running {scenario} with {controller} (plant, ECU, recorder as processes) ...", file=sys.stderr, flush=True)
-    run = run_session(bus, scenario, controller, out, lockstep=lockstep)
+    run = run_session(bus, scenario, controller, out, lockstep=lockstep, ecu_args=tuple(ecu_args))
     if run["plant"] is None or run["ecu"] is None:
         raise RuntimeError(f"the run did not complete; see the logs in {out}/ (plant.txt, ecu.txt)")
     analysis = analyze(run["trace"], truth_path=run["truth"], plots_dir=str(out / "plots"))

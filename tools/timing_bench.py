@@ -7,6 +7,7 @@ runs, beside the ECU issue's targets. It is the benchmark behind the timing chan
 git log; a PNG shows the runs against the targets.
 
     hil timing-bench [--runs 5] [--scenario nominal] [--controller planar] [-o out/timing] [--json]
+                     [--ecu-arg=--send-slot-ms=2.0 ...]   # A/B of an ECU option
 """
 
 import json
@@ -25,9 +26,9 @@ FIGURES = ("deadline_misses", "period_ms_mean", "period_ms_p99_dev", "ecu_period
            "lateness_ms_p99", "dtc_m")
 
 
-def one_run(out_dir: Path, scenario: str, controller: str, bus: str) -> dict:
+def one_run(out_dir: Path, scenario: str, controller: str, bus: str, ecu_args=()) -> dict:
     from tools.demo import demo
-    report = demo(bus, scenario, controller, str(out_dir))
+    report = demo(bus, scenario, controller, str(out_dir), ecu_args=ecu_args)
     ecu = json.loads((out_dir / "ecu.json").read_text())
     return {"deadline_misses": report["deadline_misses"], "period_ms_mean": report["period_ms_mean"],
             "period_ms_p99_dev": report["period_ms_p99_dev"],          # on the bus (the trace)
@@ -36,6 +37,7 @@ def one_run(out_dir: Path, scenario: str, controller: str, bus: str) -> dict:
             "input_age_ms_p99": ecu["input_age_ms_p99"], "solve_ms_p50": ecu["solve_ms_p50"],
             "solve_ms_p99": ecu["solve_ms_p99"], "feedback_ms_p50": ecu["feedback_ms_p50"],
             "feedback_ms_p99": ecu["feedback_ms_p99"], "lateness_ms_p99": ecu["lateness_ms_p99"],
+            "speculation_hits": ecu.get("speculation_hits"), "cycles": ecu["cycles"],
             "latency_parts_ms_p99": ecu["latency_parts_ms_p99"], "dtc_m": report["dtc_m"],
             "collision": report["collision"]}
 
@@ -48,18 +50,18 @@ def met(run: dict) -> dict:
             "collision": not run["collision"]}
 
 
-def bench(runs: int, scenario: str, controller: str, out: Path, bus: str = "loopback") -> dict:
+def bench(runs: int, scenario: str, controller: str, out: Path, bus: str = "loopback", ecu_args=()) -> dict:
     results = []
     with tqdm(total=runs, desc="timing-bench", unit="run", file=sys.stderr) as bar:
         for i in range(runs):
-            results.append(one_run(out / f"run{i}", scenario, controller, bus))
+            results.append(one_run(out / f"run{i}", scenario, controller, bus, ecu_args))
             bar.set_postfix(lat_p99=results[-1]["latency_ms_p99"], dev_p99=round(results[-1]["period_ms_p99_dev"], 3))
             bar.update()
     summary = {name: {"median": float(np.median([r[name] for r in results])),
                       "worst": float(max(r[name] for r in results)) if name != "dtc_m" else float(min(r[name] for r in results))}
                for name in FIGURES}
     passed = {k: sum(met(r)[k] for r in results) for k in met(results[0])}
-    report = {"scenario": scenario, "controller": controller, "runs": runs, "targets": TARGETS,
+    report = {"scenario": scenario, "controller": controller, "ecu_args": list(ecu_args), "runs": runs, "targets": TARGETS,
               "runs_meeting_target": passed, "summary": summary, "per_run": results}
     (out / "timing_bench.json").write_text(json.dumps(report, indent=1))
     from tools.plots import timing_runs
@@ -73,7 +75,7 @@ def main(args) -> int:
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     try:
-        report = bench(args.runs, args.scenario, args.controller, out, args.bus)
+        report = bench(args.runs, args.scenario, args.controller, out, args.bus, args.ecu_arg or ())
     except (RuntimeError, ValueError) as exc:
         print(f"hil timing-bench: {exc}", file=sys.stderr)
         return 2

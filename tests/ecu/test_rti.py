@@ -94,3 +94,43 @@ def test_feedback_on_a_newer_snapshot(controllers):
     one_shot = ctrl.solve(newer, sc)
     assert split.ok and one_shot.ok
     np.testing.assert_array_equal(c.x, x_split)
+
+
+def test_speculation_is_kept_only_for_the_same_inputs(controllers):
+    """speculate() answers the tick only when the tick's snapshot (and issued brake command) is
+    the one it solved for, and then with exactly the step a solve at the tick would give."""
+    ctrl = controllers["planar"]
+    c = ctrl._c
+    sc = scenario()
+    first, older = state(x=70.0), state(x=70.0 + 24.8 * 0.035, y=0.05, r=0.01)
+    newer = dataclasses.replace(older, x_m=older.x_m + 0.25, y_m=0.06)
+
+    def fresh(snapshot_prep, snapshot_tick, issued=None):
+        ctrl.reset()
+        ctrl.solve(first, sc)
+        if issued is not None:
+            ctrl.note_issued(issued)
+        ctrl.prepare(snapshot_prep, sc)
+        return ctrl.finish(ctrl.solve_c(snapshot_tick, sc)), c.x.copy()
+
+    _, x_same = fresh(older, older)
+    _, x_newer = fresh(older, newer)
+    for tick_snapshot, expected in ((older, x_same), (newer, x_newer)):
+        ctrl.reset()
+        ctrl.solve(first, sc)
+        ctrl.prepare(older, sc)
+        ctrl.speculate(older, sc)
+        hits = ctrl.speculation_hits
+        res = ctrl.finish(ctrl.solve_c(tick_snapshot, sc))
+        assert res.ok
+        assert ctrl.speculation_hits == hits + (tick_snapshot is older)
+        np.testing.assert_array_equal(c.x, expected)
+    # a different issued brake command changes x_0: the speculation is not used
+    ctrl.reset()
+    ctrl.solve(first, sc)
+    ctrl.prepare(older, sc)
+    ctrl.speculate(older, sc)
+    hits = ctrl.speculation_hits
+    ctrl.note_issued(np.array([500.0, 500.0, 0.0, 0.0]))
+    ctrl.finish(ctrl.solve_c(older, sc))
+    assert ctrl.speculation_hits == hits
