@@ -91,3 +91,48 @@ def test_injection_schedule():
     due = [k for k in range(200) if inj._due(k, inj.delay_every, inj.delays_done) and not setattr(
         inj, "delays_done", inj.delays_done + 1)]
     assert due == [30, 40, 50]
+
+
+def test_speculation_reruns_on_each_snapshot_that_comes_in_before_the_stop(monkeypatch):
+    """EcuRuntime._speculate_until: one speculation on the latest snapshot, one more on each
+    newer snapshot until the stop time, none after a refused (stale, reset) state. Stand-ins
+    for the inputs and the worker: what is tested is the loop's policy."""
+    import numpy as np
+
+    from ecu.runtime import EcuRuntime
+
+    class Inputs:
+        def __init__(self, arrivals):
+            self.arrivals = list(arrivals)      # (state, scenario) per new snapshot, then timeouts
+            self.snapshots = 0
+
+        def latest(self):
+            return "s0", 0.0, "sc"
+
+        def wait_new_state(self, seen, timeout_s):
+            assert timeout_s > 0
+            if not self.arrivals:
+                return None, seen, "sc"
+            self.snapshots += 1
+            state, scenario = self.arrivals.pop(0)
+            return state, self.snapshots, scenario
+
+    class Worker:
+        def __init__(self):
+            self.calls = []
+
+        def speculate(self, state, scenario, issued):
+            self.calls.append((state, scenario, tuple(issued)))
+
+    rt = EcuRuntime.__new__(EcuRuntime)
+    rt.sent_brake, rt.need_reset = np.array([1.0, 2.0, 0.0, 0.0]), False
+    rt.inputs, rt.worker = Inputs([("s1", "sc"), ("s2", "sc")]), Worker()
+    rt._speculate_until(float("inf"))
+    assert [c[0] for c in rt.worker.calls] == ["s0", "s1", "s2"]
+    assert all(c[2] == (1.0, 2.0, 0.0, 0.0) for c in rt.worker.calls)
+    rt.worker, rt.inputs = Worker(), Inputs([("s1", "sc")])
+    rt._speculate_until(0.0)                   # the stop time has passed: the latest snapshot only
+    assert [c[0] for c in rt.worker.calls] == ["s0"]
+    rt.worker, rt.inputs, rt.need_reset = Worker(), Inputs([("s1", "sc")]), True
+    rt._speculate_until(float("inf"))          # a reset is due: the tick prepares afresh, nothing ahead
+    assert rt.worker.calls == []
