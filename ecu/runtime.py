@@ -160,10 +160,6 @@ class EcuRuntime:
     def _command_frames(self, k: int, angle: float, brake):
         return messages.command_frames(self.packer, messages.Command(k, angle, tuple(float(b) for b in brake)))
 
-    def _send_command(self, k: int, angle: float, brake) -> float:
-        self._send(self._command_frames(k, angle, brake))
-        return time.monotonic()
-
     def _deliver(self, job: int, angle: float, brake) -> float | None:
         """Worker thread, the moment a feasible command is ready: its frames go to the bus at the
         send slot (tick + slot) if it is early, at once if it is later, with no hand-over to the
@@ -292,7 +288,16 @@ class EcuRuntime:
         latency = 0.0
         if command is not None:
             angle, brake = command
-            sent_s = outcome.sent_s if outcome is not None and outcome.sent_s is not None else self._send_command(k, angle, brake)
+            if outcome is not None and outcome.sent_s is not None:
+                sent_s = outcome.sent_s                       # the worker sent it
+            else:
+                # a fallback step or a FAULT command: at the same output instant as a solution
+                # (no earlier, so a mode change does not jolt the rhythm; at once when past it)
+                frames = self._command_frames(k, angle, brake)
+                if not self.lockstep:
+                    sleep_until(tick_s + self.send_slot_s)
+                self._send(frames)
+                sent_s = time.monotonic()
             latency = sent_s - tick_s if not self.lockstep else 0.0
             self.sent_angle, self.sent_brake = angle, np.asarray(brake, float)
         self.last_outcome = outcome
