@@ -37,6 +37,7 @@ SOURCES = [_ROOT / f for f in ("models.py", "ocp.py", "layout.py", "calibration.
                                "codegen_patch.py", "codegen.py")] + [_ROOT.parent / "dbc" / f for f in ("limits.py", "reference.py")]
 CONFIGS = [calibration.VEHICLE_FILE, calibration.CONTROLLER_FILE]
 LIB_NAME = "solver"   # C symbol prefix of the generated function
+KEEP_BUILDS = 3       # builds kept per controller in the cache (the newest); older ones are pruned after a build
 
 
 def cache_root() -> Path:
@@ -82,6 +83,20 @@ def artifact_dir(controller: str) -> Path:
 
 def library_path(controller: str) -> Path:
     return artifact_dir(controller) / f"lib{LIB_NAME}.so"
+
+
+def prune(controller: str, keep: int = KEEP_BUILDS) -> list:
+    """Remove all but the `keep` newest builds of `controller` from the cache (by the time they
+    were built); returns the removed directories. Each source or config change makes a new
+    build, and nothing else ever removes one. A process that still runs a removed library keeps
+    its mapping (Linux), and a later load of that key simply builds it again."""
+    builds = sorted((d for d in cache_root().glob(f"{controller}-*") if (d / "meta.json").is_file()),
+                    key=lambda d: (d / "meta.json").stat().st_mtime, reverse=True)
+    removed = []
+    for d in builds[keep:]:
+        shutil.rmtree(d, ignore_errors=True)
+        removed.append(d)
+    return removed
 
 
 def _say(progress: bool, msg: str):
@@ -173,6 +188,10 @@ def build(controller: str, progress: bool = True, force: bool = False) -> Path:
                 shutil.rmtree(final)
             os.replace(tmp, final)
             _say(progress, f"[ecu build {controller}] 3/3 cached at {final} ({time.monotonic() - t0:.1f} s total)")
+            removed = prune(controller)
+            if removed:
+                _say(progress, f"[ecu build {controller}]     removed {len(removed)} older build(s) of {controller} "
+                               f"(the cache keeps the newest {KEEP_BUILDS})")
         finally:
             if tmp.exists():
                 shutil.rmtree(tmp, ignore_errors=True)

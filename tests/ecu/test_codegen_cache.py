@@ -24,3 +24,21 @@ def test_artifacts_outside_repo(controllers):
     repo = Path(__file__).resolve().parents[2]
     for c in controllers.values():
         assert repo not in c.so_path.resolve().parents
+
+
+def test_prune_keeps_the_newest_builds_of_that_controller_only(monkeypatch, tmp_path):
+    import os
+    monkeypatch.setenv("HIL_CACHE_DIR", str(tmp_path))
+    for i in range(5):
+        for name in ("planar", "nl-bicycle"):
+            d = tmp_path / f"{name}-{i:016x}"
+            d.mkdir()
+            (d / "meta.json").write_text("{}")
+            os.utime(d / "meta.json", (1000 + i, 1000 + i))
+    (tmp_path / "planar-half-written").mkdir()        # no meta.json: a build in progress, left alone
+    removed = codegen.prune("planar", keep=3)
+    assert sorted(d.name for d in removed) == [f"planar-{i:016x}" for i in (0, 1)]
+    left = sorted(d.name for d in tmp_path.iterdir())
+    assert [n for n in left if n.startswith("planar-0")] == [f"planar-{i:016x}" for i in (2, 3, 4)]
+    assert sum(n.startswith("nl-bicycle-") for n in left) == 5
+    assert "planar-half-written" in left
