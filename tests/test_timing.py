@@ -5,13 +5,14 @@ Bounds, for a loaded 2-core CI machine (the plant, the ECU, the recorder and the
 server share two cores with the test runner):
 - mean command period within 1 % of 35 ms: the schedule is absolute (t0 + k * 35 ms), so
   the mean over ~150 periods only moves with the first and last frame's jitter;
-- p99 |period - 35 ms| <= 10 ms: a command leaves at tick + 2.5 ms or, when the solve is
-  later, the moment it is done; on this 2-core VM a solve after 35 ms of other work has
-  tails of 4-6 ms (cold caches, other tenants), and the loopback server's Python threads
-  stamp the frames with their own jitter. Measured here: 2.3-4.8 ms on an idle machine,
-  5.1-8.8 ms with a QEMU guest busy on the other core. The figure itself is a benchmark
-  (`hil demo --json`: period_ms_p99_dev), not this bound; a drifting or bursting scheduler
-  fails the 1 % mean and the gap bounds instead;
+- p99 |period - 35 ms| <= 10 ms: a command leaves at the send slot (tick + 2.2 ms) or, when
+  the feedback is later, the moment it is done; on this 2-core VM a QP after 35 ms of other
+  work has tails of several ms when other tenants are busy, and the loopback server's Python
+  threads stamp the frames with their own jitter. Measured here before the RTI split and the
+  speculative feedback: 2.3-4.8 ms on an idle machine, 5.1-8.8 ms with a QEMU guest busy on
+  the other core; with them, `hil timing-bench` gives 0.2-0.9 ms on an idle machine. The
+  figure itself is a benchmark (`hil timing-bench`, `hil demo --json`: period_ms_p99_dev),
+  not this bound; a drifting or bursting scheduler fails the 1 % mean and the gap bounds instead;
 - max gap <= 35 + 10 (send deadline) + 8 ms: a fallback command leaves at the send
   deadline instead of right after the solve, plus the same stamping noise.
 """
