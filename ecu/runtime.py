@@ -159,6 +159,15 @@ class EcuRuntime:
                 except Exception:
                     self.send_errors += 1
 
+    def _send_at(self, frames, at_s: float | None) -> float:
+        """Hand the frames to the bus at the monotonic instant at_s (at once when it has passed,
+        or when None); returns the time they were handed over. The one output path of both the
+        worker (solutions) and the scheduler (fallback steps, FAULT commands)."""
+        if at_s is not None:
+            sleep_until(at_s)
+        self._send(frames)
+        return time.monotonic()
+
     def _command_frames(self, k: int, angle: float, brake):
         return messages.command_frames(self.packer, messages.Command(k, angle, tuple(float(b) for b in brake)))
 
@@ -171,9 +180,7 @@ class EcuRuntime:
         with self._send_lock:
             if self._open_cycle != job:
                 return None
-            sleep_until(self._send_at_s)       # returns at once when the slot has passed
-            self._send(frames)
-            sent = time.monotonic()
+            sent = self._send_at(frames, self._send_at_s)
             self._open_cycle = None
             self._delivered = (job, sent)
             return sent
@@ -295,11 +302,8 @@ class EcuRuntime:
             else:
                 # a fallback step or a FAULT command: at the same output instant as a solution
                 # (no earlier, so a mode change does not jolt the rhythm; at once when past it)
-                frames = self._command_frames(k, angle, brake)
-                if not self.lockstep:
-                    sleep_until(tick_s + self.send_slot_s)
-                self._send(frames)
-                sent_s = time.monotonic()
+                sent_s = self._send_at(self._command_frames(k, angle, brake),
+                                       None if self.lockstep else tick_s + self.send_slot_s)
             latency = sent_s - tick_s if not self.lockstep else 0.0
             self.sent_angle, self.sent_brake = angle, np.asarray(brake, float)
         self.last_outcome = outcome

@@ -160,7 +160,6 @@ class SolverWorker:
         plan = None
         if result is not None and result.ok and not injected_failure:
             plan = plan_commands(result.plan_x, ctrl.layout.has_brakes)
-            ctrl.command(1)                    # the step that goes out now becomes the Tb_cal memory
         if result is not None:
             self.solve_times_s[self.solves % len(self.solve_times_s)] = result.solve_time_s
             self.feedback_times_s[self.solves % len(self.feedback_times_s)] = result.feedback_time_s
