@@ -112,10 +112,14 @@ def guest_steps() -> list[GuestStep]:
         GuestStep("candump_stop", 'sleep 0.5; kill -INT "$(cat "$OUT/candump.pid")"; '
                                   'wait "$(cat "$OUT/candump.pid")"; wc -l < "$OUT/trace.log"'),
         # the project on vcan0, recorded by can-utils into a trace of its own
-        GuestStep("hil_candump_start", 'candump -L "$CHANNEL" > "$OUT/hil_trace.log" 2> "$OUT/hil_candump.err" & '
-                                       'echo $! > "$OUT/hil_candump.pid"; sleep 1; kill -0 "$(cat "$OUT/hil_candump.pid")"'),
         GuestStep("bus_check", '"$PY" -m tools.cli bus-check --bus "socketcan:$CHANNEL" --duration 2 --json '
                                '> "$OUT/bus_check.json"; rc=$?; cat "$OUT/bus_check.json"; [ $rc -eq 0 ]'),
+        # the ECU + plant trace starts after bus-check: bus-check sends ECU_STEER_CMD and VEH_TIME
+        # with alive counters of its own, so in one trace the ECU's first command could follow
+        # bus-check's last frame with the same counter (counter_repeated) or 4+ ahead (counter_jump),
+        # as any receiver would see two sessions on one id
+        GuestStep("hil_candump_start", 'candump -L "$CHANNEL" > "$OUT/hil_trace.log" 2> "$OUT/hil_candump.err" & '
+                                       'echo $! > "$OUT/hil_candump.pid"; sleep 1; kill -0 "$(cat "$OUT/hil_candump.pid")"'),
         # ECU and plant as two processes on vcan0, real time stretched by TIME_DILATION (TCG is slow):
         # function, not deadlines
         GuestStep("ecu_plant",

@@ -4,4 +4,5 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash tools/setup.sh
+export PATH="$PWD/.venv/bin:$PATH"   # the venv's executables first, as on a fresh machine
 exec .venv/bin/hil demo "$@"

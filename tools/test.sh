@@ -4,6 +4,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash tools/setup.sh
+# the processes the tests start find the project's executables (cantools, vng, virtme-run, hil...)
+# in the venv first, as on a fresh machine where nothing else has them
+export PATH="$PWD/.venv/bin:$PATH"
 if [ -f tools/install_system_deps.sh ]; then bash tools/install_system_deps.sh; fi
 export OPENBLAS_NUM_THREADS=1
 set +e

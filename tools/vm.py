@@ -92,12 +92,25 @@ def find_kernel(boot: Path = Path("/boot"), modules: Path = Path("/lib/modules")
 
 
 def find_vng() -> str | None:
-    """``vng`` on PATH, else next to this Python (a venv not activated)."""
-    found = shutil.which("vng")
-    if found:
-        return found
+    """``vng`` next to this Python (the project's venv, activated or not), else on PATH.
+
+    The venv's own copy comes first so that a fresh machine finds the same one as a
+    developer's, whatever else is on PATH."""
     cand = Path(sys.executable).parent / "vng"
-    return str(cand) if cand.is_file() and os.access(cand, os.X_OK) else None
+    if cand.is_file() and os.access(cand, os.X_OK):
+        return str(cand)
+    return shutil.which("vng")
+
+
+def vng_host_env(vng: str) -> dict[str, str]:
+    """The environment ``vng`` runs in on the host: ours, with the directories of ``vng`` and of
+    this Python first on PATH. vng starts ``virtme-run`` (and its helpers) by bare name, and on a
+    fresh machine those exist only in the venv's bin directory."""
+    env = dict(os.environ)
+    first = [str(Path(vng).parent), str(Path(sys.executable).parent)]
+    rest = [d for d in env.get("PATH", "").split(os.pathsep) if d]
+    env["PATH"] = os.pathsep.join(dict.fromkeys(first + rest))
+    return env
 
 
 def _find_busybox() -> str | None:
@@ -234,6 +247,7 @@ def run_in_vm(
         proc = subprocess.Popen(
             argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
             text=True, errors="replace", start_new_session=True, cwd=str(cwd_p),
+            env=vng_host_env(vng),
         )
         timed_out = False
         try:

@@ -2,6 +2,7 @@
 project relies on (cycle times, E2E data ids, comments, SI units)."""
 
 import subprocess
+import sys
 
 import cantools
 import pytest
@@ -14,7 +15,7 @@ from tools.dbc_report import frame_bits_worst_case, report
 def test_loads_strictly_and_dumps_cleanly():
     db = cantools.database.load_file(str(DBC_PATH), strict=True)
     assert {n.name for n in db.nodes} == {"ECU", "PLANT"}
-    out = subprocess.run(["cantools", "dump", str(DBC_PATH)], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-m", "cantools", "dump", str(DBC_PATH)], capture_output=True, text=True, check=True)
     assert "ECU_STEER_CMD" in out.stdout and not out.stderr
 
 
