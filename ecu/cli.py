@@ -1,7 +1,6 @@
 """`ecu`: the controller process and its solver build."""
 
 import argparse
-import json
 import sys
 
 from dbc.process import RT_PRIORITY_ECU
@@ -11,7 +10,9 @@ DESCRIPTION = """Integrated NMPC ECU (steering + four-wheel differential braking
 
   run    the ECU process on a bus: receive checks, scheduler, solver, fallback, counters
   build  generate the C solvers with CasADi and compile them (cached by input hash)
-  bench  closed loop in one process against the plant model: solve times and KPIs
+
+The closed-loop bench against the plant model is `hil bench` (tools/): the ECU package does
+not import the plant.
 
 Controllers: planar (integrated NMPC, 15 states), nl-bicycle (Dugoff bicycle), lin-bicycle.
 """
@@ -49,11 +50,6 @@ def build_parser():
     p = sub.add_parser("build", help="generate and compile the solvers")
     p.add_argument("controllers", nargs="*", default=["planar", "nl-bicycle", "lin-bicycle"])
     p.add_argument("--force", action="store_true", help="rebuild even if the cache is up to date")
-
-    p = sub.add_parser("bench", help="closed-loop solve times and KPIs (one process, no bus)")
-    p.add_argument("--controller", default="planar")
-    p.add_argument("--scenario", default="nominal")
-    p.add_argument("--json", action="store_true")
     return parser
 
 
@@ -68,12 +64,6 @@ def main(argv=None) -> int:
         for name in args.controllers:
             path = codegen.build(name, progress=True, force=args.force)
             print(f"{name}: {path}")
-        return 0
-    if args.command == "bench":
-        # the closed loop needs the plant model, which the ECU package may not import: it lives in tools/
-        from tools.closed_loop import run
-        result = run(args.controller, scenario=args.scenario)
-        print(json.dumps(result) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
         return 0
     parser.print_help()
     return 2

@@ -13,6 +13,7 @@ DESCRIPTION = """User tools of the HIL NMPC prototype.
   bus-check   two processes exchange protected frames; round trip, losses, rejections
   dbc-report  messages, senders, cycle times, bus load, unprotected messages
   timing-bench  the demo N times: latency, period jitter, solve time per run, against the targets
+  bench       closed loop in one process against the plant model (no bus): solve times and KPIs
 
 Bus specs (--bus): socketcan:vcan0 | loopback[:PORT] | auto | interface=NAME,channel=CH[,bitrate=N]
 """
@@ -72,6 +73,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("dbc-report", help="DBC messages, cycle times, bus load at 500 kbit/s")
     p.add_argument("--dbc", default=None)
     p.add_argument("--json", action="store_true")
+
+    p = sub.add_parser("bench", help="closed-loop solve times and KPIs (one process, no bus)")
+    p.add_argument("--controller", default="planar", choices=("planar", "nl-bicycle", "lin-bicycle"))
+    p.add_argument("--scenario", default="nominal", help="scenario name (`plant scenarios`) or file")
+    p.add_argument("--json", action="store_true")
     return parser
 
 
@@ -107,6 +113,9 @@ def main(argv=None) -> int:
     if args.command == "dbc-report":
         from tools import dbc_report
         return dbc_report.main(args)
+    if args.command == "bench":
+        from tools import closed_loop
+        return closed_loop.main(args)
     parser.error(f"unknown command {args.command}")
     return 2
 

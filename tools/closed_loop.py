@@ -1,6 +1,7 @@
 """Closed loop in one process: an ECU controller against the plant model, no bus.
 
     tools.closed_loop.run("planar", scenario="nominal") -> dict of KPIs and solve times
+    hil bench --controller planar --json
 
 Against plant.vehicle.VehicleSim, the same model the plant process runs (tools may import
 both ecu and plant; the ECU package itself may not). DTC and collision use the analyser's
@@ -19,6 +20,7 @@ import numpy as np  # noqa: E402
 
 from dbc import limits  # noqa: E402
 from dbc.reference import lane_change_reference  # noqa: E402
+from tools import kpi  # noqa: E402
 
 
 def _load_plant(scenario: str):
@@ -32,7 +34,6 @@ def _load_plant(scenario: str):
 def run(controller_name: str, scenario: str = "nominal", json: bool = True,
         controller=None, record: bool = False) -> dict:
     from ecu.controller import Controller
-    from tools.kpi import distance_to_collision
     sim, info = _load_plant(scenario)
     ctrl = controller or Controller.load(controller_name, build_if_missing=True, progress=True)
     ctrl.warm_up()          # as the ECU does before its first cycle (ecu/runtime.py)
@@ -66,11 +67,14 @@ def run(controller_name: str, scenario: str = "nominal", json: bool = True,
     x, y, psi = (np.array(log[k]) for k in ("x", "y", "psi"))
     yref, _, _ = lane_change_reference(x, np.array(log["vx"]), info.ref_amplitude_m, info.ref_slope_per_m,
                                        info.ref_inflection_x_m)
+    t = np.array(log["t"])
     after = x >= info.trigger_x_m
     y_final = float(y[-1])
-    overshoot = 100.0 * (float(np.max(y[after])) - y_final) / y_final if after.any() and y_final > 0 else float("nan")
-    dtc = distance_to_collision(x, y, psi, info.lead_rear_x_m, info.lead_center_y_m, info.lead_length_m,
-                                info.lead_width_m)   # the analyser's geometry (paper Fig. 5)
+    # the same formulas as `hil analyze` (tools/kpi.py): step KPIs and RMS from the trigger on
+    step = kpi.step_response_kpis(t[after], y[after], y_final=y_final) if after.sum() >= 2 else {}
+    overshoot = step.get("overshoot_pct")
+    dtc = kpi.distance_to_collision(x, y, psi, info.lead_rear_x_m, info.lead_center_y_m, info.lead_length_m,
+                                    info.lead_width_m)   # the analyser's geometry (paper Fig. 5)
     collision = dtc["collision"]
     ts = np.array(t_solve) * 1e3
     out = dict(controller=controller_name, scenario=scenario, plant="plant.vehicle", solves=len(ts),
@@ -81,7 +85,7 @@ def run(controller_name: str, scenario: str = "nominal", json: bool = True,
                qp_iterations_p50=float(np.median(qp_iters)), qp_iterations_max=int(max(qp_iters)),
                infeasible=infeasible, max_slack=float(max(slack) if slack else 0.0),
                dtc_m=dtc["dtc_m"], collision=bool(collision), overshoot_pct=overshoot,
-               y_rms_m=float(np.sqrt(np.mean((y[after] - yref[after]) ** 2))) if after.any() else float("nan"),
+               y_rms_m=kpi.rms(y[after] - yref[after]),
                y_final_m=y_final, ay_max_mps2=float(np.max(np.abs(log["ay"]))),
                brake_torque_max_nm=float(np.max(np.abs(np.array(log["tb_cmd"])))))
     if record:
@@ -89,17 +93,14 @@ def run(controller_name: str, scenario: str = "nominal", json: bool = True,
     return out
 
 
-def main(argv=None):
-    import argparse
-    ap = argparse.ArgumentParser(description="closed loop: ECU controller against the plant model")
-    ap.add_argument("--controller", default="planar")
-    ap.add_argument("--scenario", default="nominal")
-    ap.add_argument("--json", action="store_true")
-    a = ap.parse_args(argv)
-    r = run(a.controller, a.scenario, json=a.json)
-    print(_json.dumps(r, indent=1) if a.json else
-          " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in r.items()))
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+def main(args) -> int:
+    """`hil bench --controller NAME [--scenario S] [--json]`."""
+    from plant.scenario import ScenarioError
+    try:
+        r = run(args.controller, args.scenario)
+    except ScenarioError as exc:
+        print(f"hil bench: {exc}", file=sys.stderr)
+        return 2
+    print(_json.dumps(r) if args.json else
+          "\n".join(f"{k}: {v:.4g}" if isinstance(v, float) else f"{k}: {v}" for k, v in r.items()))
+    return 0
