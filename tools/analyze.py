@@ -472,7 +472,9 @@ def control(decoded, info, truth, st) -> dict:
         "beta_rate_max_degps": float(np.max(np.abs(beta_rate))) * deg,
         "constraints": constraint_checks(st, decoded, beta, beta_rate),
         "notes": notes,
-        "_series": {"y_ref": y_ref, "psi_ref": psi_ref, "r_ref": r_ref, "beta": beta},
+        "_series": {"y_ref": y_ref, "psi_ref": psi_ref, "r_ref": r_ref, "beta": beta,
+                    # the DTC instant for the path plot: the pass, or the first contact of a collision
+                    "dtc_index": dtc.get("first_collision_index") if dtc["collision"] else dtc.get("pass_index")},
     }
     # what the ECU says it tracked, against the rebuilt reference at the latest state before it
     if decoded["ecu_ref"]:
@@ -566,6 +568,7 @@ def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s
         "frames": len(frames), "duration_s": duration,
         "bad_frames": int(sum(kinds.values())), "bad_frame_kinds": kinds,
         "lost_frames": int(decoded["receiver"]["lost_frames"]),
+        "accepted_frames": int(sum(decoded["receiver"]["accepted"].values())),
         "unknown_id_frames": len(decoded["unknown_times"]),
         "bus_load_pct": 100.0 * decoded["frame_bits"] / duration / BITRATE if duration > 0 else None,
         "state_samples": 0 if st is None else int(st["t"].size),
@@ -632,8 +635,10 @@ def make_plots(out, decoded, st, info, ctrl, friction, timing):
         s = ctrl["_series"]
         written.append(plots.tracking(out / "tracking.png", st["t"], st["y_m"], s["y_ref"], st["yaw_rad"],
                                       s["psi_ref"], st["yaw_rate_radps"], s["r_ref"], t_trig))
+        written.append(plots.path(out / "path.png", st["x_m"], st["y_m"], st["yaw_rad"], s["y_ref"], info,
+                                  s["dtc_index"], ctrl["dtc_m"], ctrl["collision"]))
     elif st is not None:
-        notes.append("tracking plot skipped: no scenario (SCN_*) frames, so no reference")
+        notes.append("tracking and path plots skipped: no scenario (SCN_*) frames, so no reference or lead")
     if st is not None:
         cmds = decoded["commands"]
         tc = _bus_to_sim(st, np.asarray([t for t, _ in cmds], dtype=float)) if cmds else np.array([])
@@ -744,6 +749,11 @@ def main(args) -> int:
     except (AnalyzeError, ContractError) as exc:
         print(f"hil analyze: {exc}", file=sys.stderr)
         return 2
+    if result["accepted_frames"] == 0:
+        print(f"hil analyze: {args.trace} holds no frame of the DBC's messages that passes the receive checks "
+              f"({result['frames']} frames read, {result['bad_frames']} bad); is it a trace of this bus and this DBC?",
+              file=sys.stderr)
+        return 1
     if getattr(args, "json", False):
         print(json.dumps(result, indent=2))
     else:

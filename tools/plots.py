@@ -27,7 +27,7 @@ def _save(fig, path) -> Path:
 
 def _mark(ax, t_trigger):
     if t_trigger is not None and math.isfinite(t_trigger):
-        ax.axvline(t_trigger, color="0.6", lw=0.8, ls=":")
+        ax.axvline(t_trigger, color="0.6", lw=0.8, ls=":", label="trigger")
 
 
 def tracking(path, t, y, y_ref, psi, psi_ref, r, r_ref, t_trigger=None) -> Path:
@@ -47,6 +47,40 @@ def tracking(path, t, y, y_ref, psi, psi_ref, r, r_ref, t_trigger=None) -> Path:
     return _save(fig, path)
 
 
+def path(path, x, y, yaw, y_ref, info, dtc_index=None, dtc_m=None, collision=False) -> Path:
+    """The manoeuvre seen from above (road x-y): the SV's CG path, the
+    reference, the lead vehicle, the lanes, and the SV's outline at the DTC instant (the pass of
+    its right-front corner, or the first contact), annotated with the DTC (docs: KPI geometry)."""
+    from matplotlib.patches import Polygon, Rectangle
+    from tools.kpi import footprint_corners
+    x, y, yaw = (np.asarray(v, dtype=float) for v in (x, y, yaw))
+    fig, ax = plt.subplots(figsize=(11, 4))
+    lane_w = abs(info.ref_amplitude_m) or 3.5       # a one-lane change: the offset C1 is one lane width
+    for k, yb in enumerate((info.lead_center_y_m - lane_w / 2, info.lead_center_y_m + lane_w / 2,
+                            info.lead_center_y_m + 1.5 * lane_w)):
+        ax.axhline(yb, color="0.75", lw=1.0, ls="-" if k != 1 else "--", label="lane boundaries" if k == 0 else None)
+    ax.plot(x, np.asarray(y_ref, dtype=float), "k--", lw=1.0, label="reference y_ref")
+    ax.plot(x, y, "C0", lw=1.4, label="SV centre of gravity")
+    ax.add_patch(Rectangle((info.lead_rear_x_m, info.lead_center_y_m - info.lead_width_m / 2), info.lead_length_m,
+                           info.lead_width_m, facecolor="0.5", edgecolor="k", alpha=0.6, label="lead vehicle"))
+    ax.axvline(info.trigger_x_m, color="C2", lw=0.8, ls=":", label="trigger (CG x)")
+    if dtc_index is not None and 0 <= int(dtc_index) < x.size:
+        i = int(dtc_index)
+        corners = footprint_corners(x[i], y[i], yaw[i])
+        ax.add_patch(Polygon(corners, closed=True, fill=False, edgecolor="C3" if collision else "C1", lw=1.5,
+                             label="SV outline at the DTC instant"))
+        text = "collision" if collision else (f"DTC {dtc_m:.3f} m" if dtc_m is not None else "DTC n/a")
+        ax.annotate(text, xy=(corners[1, 0], corners[1, 1]), xytext=(45, -22), textcoords="offset points",
+                    arrowprops={"arrowstyle": "->", "color": "0.3"}, ha="left", fontsize=9)
+    ax.set_xlim(min(float(x.min()), info.trigger_x_m) - 5, max(float(x.max()), info.lead_rear_x_m + info.lead_length_m) + 5)
+    ax.set_xlabel("road x [m]")
+    ax.set_ylabel("road y [m]")
+    ax.set_title("path: SV against the lead vehicle (x and y not to the same scale)")
+    ax.legend(loc="upper left", fontsize=8, ncol=3)
+    ax.grid(True, alpha=0.3)
+    return _save(fig, path)
+
+
 def actuators(path, t_cmd, swa_cmd_deg, t_state, swa_act_deg, brake_cmd_nm, brake_act_nm, swa_limit_deg=None,
               brake_limits_nm=None, t_trigger=None) -> Path:
     """Fig. 7: steering-wheel angle and the four brake torques (command dashed, actual solid).
@@ -59,9 +93,8 @@ def actuators(path, t_cmd, swa_cmd_deg, t_state, swa_act_deg, brake_cmd_nm, brak
         ax.plot(t_state, swa_act_deg, "C0", lw=1.2, label="actual")
     if swa_limit_deg:
         for s in (-1, 1):
-            ax.axhline(s * swa_limit_deg, color="r", lw=0.8, ls="--")
+            ax.axhline(s * swa_limit_deg, color="r", lw=0.8, ls="--", label="limit" if s > 0 else None)
     ax.set_ylabel("SWA [deg]")
-    ax.legend(loc="best")
     ax.set_title("Actuators (cf. paper Fig. 7)")
     for i, ax in enumerate(axes[1:]):
         if brake_cmd_nm is not None and t_cmd is not None and len(t_cmd):
@@ -69,11 +102,13 @@ def actuators(path, t_cmd, swa_cmd_deg, t_state, swa_act_deg, brake_cmd_nm, brak
         if brake_act_nm is not None and t_state is not None and len(t_state):
             ax.plot(t_state, brake_act_nm[i], "C0", lw=1.2, label="actual")
         if brake_limits_nm:
-            ax.axhline(brake_limits_nm[i], color="r", lw=0.8, ls="--")
+            ax.axhline(brake_limits_nm[i], color="r", lw=0.8, ls="--", label="limit")
         ax.set_ylabel(f"T_b {WHEEL_LABELS[i]} [N m]")
     for ax in axes:
         ax.grid(alpha=0.3)
         _mark(ax, t_trigger)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(loc="best", fontsize=7)
     axes[-1].set_xlabel("simulation time [s]")
     return _save(fig, path)
 
@@ -101,8 +136,8 @@ def kamm_circles(path, wheels: dict) -> Path:
     for ax, (name, (fx, fy, fz, mu)) in zip(axes.flat, wheels.items()):
         cap = np.asarray(mu, dtype=float) * np.asarray(fz, dtype=float)
         with np.errstate(divide="ignore", invalid="ignore"):
-            ax.plot(np.asarray(fy) / cap, np.asarray(fx) / cap, "C0.", ms=2)
-        ax.plot(np.cos(phi), np.sin(phi), "r--", lw=1.0)
+            ax.plot(np.asarray(fy) / cap, np.asarray(fx) / cap, "C0.", ms=2, label="tyre force / (mu Fz)")
+        ax.plot(np.cos(phi), np.sin(phi), "r--", lw=1.0, label="Kamm circle")
         ax.set_xlim(-1.3, 1.3)
         ax.set_ylim(-1.3, 1.3)
         ax.set_aspect("equal")
@@ -110,6 +145,7 @@ def kamm_circles(path, wheels: dict) -> Path:
         ax.set_title(name.upper())
         ax.set_xlabel("F_y / (mu F_z)")
         ax.set_ylabel("F_x / (mu F_z)")
+    axes.flat[0].legend(loc="lower left", fontsize=8)
     fig.suptitle("Kamm circles per wheel (cf. paper Fig. 13)")
     return _save(fig, path)
 

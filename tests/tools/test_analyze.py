@@ -188,6 +188,16 @@ def test_main_missing_files_exit_2(tmp_path, capsys, clean):
         assert err.startswith("hil analyze:") and "\n" not in err
 
 
+def test_a_trace_with_no_decodable_frame_exits_1_with_one_line(tmp_path, capsys, clean):
+    trace = tmp_path / "foreign.log"
+    trace.write_text("(1.000000) vcan0 7FF#0011\n(1.010000) vcan0 123#zz\n(1.020000) vcan0 101#0000000000000000\n")
+    assert main(_args(trace)) == 1
+    captured = capsys.readouterr()
+    err = captured.err.strip()
+    assert err.startswith("hil analyze:") and "\n" not in err and "no frame" in err
+    assert captured.out == ""
+
+
 def test_main_json_plots_and_truth(tmp_path, capsys, synth, clean):
     path, _ = clean
     truth = tmp_path / "truth.csv"
@@ -209,7 +219,8 @@ def test_main_json_plots_and_truth(tmp_path, capsys, synth, clean):
     expected_kamm = math.hypot(200.0, 3000.0 * max(np.abs(np.sin(t)))) / (0.9 * 4000.0)
     assert r["kamm_max"]["fl"] == pytest.approx(expected_kamm, rel=1e-6)
     assert r["friction"]["gg_source"] == "truth"
-    for png in ("tracking.png", "actuators.png", "gg.png", "kamm.png", "solve_time.png", "command_period.png"):
+    for png in ("tracking.png", "path.png", "actuators.png", "gg.png", "kamm.png", "solve_time.png",
+                "command_period.png"):
         assert (plots / png).is_file(), png
     # without truth: no Kamm KPIs, and a note says why (the plot is skipped with the same note)
     assert main(_args(path)) == 0
