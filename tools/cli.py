@@ -13,6 +13,7 @@ DESCRIPTION = """User tools of the HIL NMPC prototype.
   bus-check   two processes exchange protected frames; round trip, losses, rejections
   dbc-report  messages, senders, cycle times, bus load, unprotected messages
   timing-bench  the demo N times: latency, period jitter, solve time per run, against the targets
+  monitor     live terminal view of the ECU's mode, counters, solve time, latency, tracking, bus load
   bench       closed loop in one process against the plant model (no bus): solve times and KPIs
 
 Bus specs (--bus): socketcan:vcan0 | loopback[:PORT] | auto | interface=NAME,channel=CH[,bitrate=N]
@@ -74,6 +75,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dbc", default=None)
     p.add_argument("--json", action="store_true")
 
+    p = sub.add_parser("monitor", help="live view of a running ECU and plant on a bus (Ctrl-C ends)")
+    p.add_argument("--bus", default="auto", help="bus spec of the running demo or bench")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+
     p = sub.add_parser("bench", help="closed-loop solve times and KPIs (one process, no bus)")
     p.add_argument("--controller", default="planar", choices=("planar", "nl-bicycle", "lin-bicycle"))
     p.add_argument("--scenario", default="nominal", help="scenario name (`plant scenarios`) or file")
@@ -113,6 +118,9 @@ def main(argv=None) -> int:
     if args.command == "dbc-report":
         from tools import dbc_report
         return dbc_report.main(args)
+    if args.command == "monitor":
+        from tools import monitor
+        return monitor.main(args)
     if args.command == "bench":
         from tools import closed_loop
         return closed_loop.main(args)
