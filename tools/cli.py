@@ -14,6 +14,7 @@ DESCRIPTION = """User tools of the HIL NMPC prototype.
   dbc-report  messages, senders, cycle times, bus load, unprotected messages
   timing-bench  the demo N times: latency, period jitter, solve time per run, against the targets
   monitor     live terminal view of the ECU's mode, counters, solve time, latency, tracking, bus load
+  solver-bench  the C solver alone on a recorded closed-loop sequence: phase times, iterations, solution check
   bench       closed loop in one process against the plant model (no bus): solve times and KPIs
 
 Bus specs (--bus): socketcan:vcan0 | loopback[:PORT] | auto | interface=NAME,channel=CH[,bitrate=N]
@@ -79,6 +80,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bus", default="auto", help="bus spec of the running demo or bench")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
 
+    p = sub.add_parser("solver-bench", help="the C solver replayed on a recorded closed loop, back to back and 35 ms apart")
+    p.add_argument("--controller", default="planar", choices=("planar", "nl-bicycle", "lin-bicycle"))
+    p.add_argument("--scenario", default="nominal", help="scenario name (`plant scenarios`) or file")
+    p.add_argument("--plot", default=None, metavar="PNG", help="write box plots of the phase times here")
+    p.add_argument("--save", default=None, metavar="NPZ", help="keep the recorded sequence (inputs and solutions)")
+    p.add_argument("--reference", default=None, metavar="NPZ",
+                   help="replay a sequence saved earlier instead of recording one, and check against its solutions")
+    p.add_argument("--json", action="store_true")
+
     p = sub.add_parser("bench", help="closed-loop solve times and KPIs (one process, no bus)")
     p.add_argument("--controller", default="planar", choices=("planar", "nl-bicycle", "lin-bicycle"))
     p.add_argument("--scenario", default="nominal", help="scenario name (`plant scenarios`) or file")
@@ -121,6 +131,9 @@ def main(argv=None) -> int:
     if args.command == "monitor":
         from tools import monitor
         return monitor.main(args)
+    if args.command == "solver-bench":
+        from tools import solver_bench
+        return solver_bench.main(args)
     if args.command == "bench":
         from tools import closed_loop
         return closed_loop.main(args)

@@ -227,6 +227,20 @@ def solve_time_bars(path, labels, p50, p99, mx, limit_ms=35.0) -> Path:
     return _save(fig, path)
 
 
+def solver_phases(path, series: dict, phases) -> Path:
+    """hil solver-bench: per regime (back to back / 35 ms gaps), the distribution of each phase's
+    time as box plots (whiskers 1-99 %)."""
+    fig, axes = plt.subplots(1, len(series), figsize=(5 * len(series), 4), sharey=True, squeeze=False)
+    for ax, (regime, times) in zip(axes[0], series.items()):
+        ax.boxplot([times[p] for p in phases], whis=(1, 99), showfliers=True, flierprops={"ms": 2})
+        ax.set_xticks(range(1, len(phases) + 1), phases)
+        ax.set_title({"warm": "back to back", "cold": "35 ms between solves"}.get(regime, regime))
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("time [ms]")
+    fig.suptitle("solver phases (box: quartiles, whiskers: 1-99 %)")
+    return _save(fig, path)
+
+
 def timing_runs(results, targets: dict, path) -> Path:
     """`hil timing-bench`: per run, the tick->command latency p99, the period deviation p99 on the
     bus and the solve-time p99, with the targets as dashed lines."""

@@ -1,0 +1,55 @@
+"""hil solver-bench: the replay gives back the recorded solutions, and notices when it does not."""
+
+import json
+
+import numpy as np
+import pytest
+
+from tools import solver_bench
+from tools.cli import main as hil
+
+
+@pytest.fixture(scope="module")
+def recorded(controllers):
+    ctrl, steps = solver_bench.record("planar", "nominal", controller=controllers["planar"], progress=False)
+    return ctrl, steps[:60]
+
+
+def test_replay_reproduces_the_recorded_steps_in_both_regimes(recorded):
+    ctrl, steps = recorded
+    for gap in (0.0, 0.005):
+        r = solver_bench.replay(ctrl, steps, gap)
+        assert r["max_solution_diff"] < 1e-9
+        assert r["qp_iterations"].min() >= 1
+        t = r["times_ms"]
+        assert np.all(t["solve"] >= t["prep"]) and np.all(t["feedback"] >= t["qp"]) and np.all(t["qp"] > 0)
+        assert np.allclose(t["solve"], t["prep"] + t["feedback"])
+
+
+def test_a_changed_problem_shows_in_the_solution_check(recorded):
+    ctrl, steps = recorded
+    shifted = [solver_bench.Step(s.meas.copy(), s.w0.copy(), s.dw + 1e-3) for s in steps[:5]]
+    assert solver_bench.replay(ctrl, shifted, 0.0)["max_solution_diff"] == pytest.approx(1e-3, rel=1e-6)
+
+
+def test_saved_sequence_replays_and_a_foreign_one_is_refused(tmp_path, recorded, controllers):
+    ctrl, steps = recorded
+    path = tmp_path / "seq.npz"
+    solver_bench.save(path, steps)
+    again = solver_bench.load(path, ctrl)
+    assert len(again) == len(steps) and np.array_equal(again[3].dw, steps[3].dw)
+    with pytest.raises(ValueError, match="another problem"):
+        solver_bench.load(path, controllers["lin-bicycle"])
+
+
+def test_cli_json_has_every_figure_of_both_regimes(tmp_path, capsys, recorded):
+    path = tmp_path / "seq.npz"
+    solver_bench.save(path, recorded[1][:20])
+    assert hil(["solver-bench", "--reference", str(path), "--json", "--plot", str(tmp_path / "p.png")]) == 0
+    r = json.loads(capsys.readouterr().out)
+    for regime in ("warm", "cold"):
+        for phase in ("solve", "prep", "feedback", "qp"):
+            for stat in ("p50", "p99", "max"):
+                assert r[f"{regime}_{phase}_ms_{stat}"] > 0
+    assert r["solves"] == 20 and r["max_solution_diff"] < 1e-9 and r["qp_iterations_max"] >= r["qp_iterations_p50"]
+    assert (tmp_path / "p.png").stat().st_size > 0

@@ -1,0 +1,178 @@
+"""`hil solver-bench`: the generated solver alone, replayed on a recorded closed-loop sequence.
+
+1. Record: the controller closes the loop against the plant model in one process (the same
+   deterministic sequence a lockstep run gives: one solve per 35 ms cycle, tools/closed_loop.py).
+   Per cycle the inputs of the C solver are kept: the snapshot's measurement vector (from which
+   the generated `online` function writes x_0 and p), the warm start w0 the preparation
+   linearises at, and the step dw that came out.
+2. Replay the sequence through the library's C functions in two regimes: back to back (warm
+   caches) and with 35 ms of sleep between solves (as in the ECU, where other processes run in
+   between and evict the solver's code and data). Each solve is timed by phase:
+     prep      `prep`: linearisation, cost Hessian and gradient, constraint rows (before the tick)
+     feedback  `online` for the tick's x_0, the x_0 bounds, and `qp` (after the tick)
+     qp        `qp` alone (HPIPM)
+     solve     prep + feedback
+   and its step is compared with the recorded one (max |dw - dw_recorded|): a faster solver
+   must give the same solutions.
+
+Only the C calls are timed (time.perf_counter around each foreign call, as the ECU does).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+from dbc import limits  # noqa: E402
+
+PHASES = ("solve", "prep", "feedback", "qp")
+REGIMES = {"warm": 0.0, "cold": limits.ECU_CYCLE_S}   # sleep between solves [s]
+
+
+@dataclass
+class Step:
+    meas: np.ndarray      # measurement vector of the snapshot (ecu.online.measurement)
+    w0: np.ndarray        # linearisation point (the shifted warm start with x_0 in front)
+    dw: np.ndarray        # the step the closed loop got
+
+
+def record(controller_name: str, scenario: str = "nominal", controller=None, progress: bool = True) -> tuple:
+    """Close the loop against the plant model; returns (controller, [Step, ...])."""
+    from ecu.controller import Controller
+    from tools.closed_loop import _load_plant
+    sim, info = _load_plant(scenario)
+    ctrl = controller or Controller.load(controller_name, build_if_missing=True, progress=progress)
+    ctrl.warm_up()
+    c = ctrl._c            # the bound C library (ecu.csolver.SolverLibrary): the bench drives it directly
+    steps, since_ok = [], 0
+    for k in range(int(round(info.duration_s / limits.ECU_CYCLE_S))):
+        st = sim.measurement(k)
+        res = ctrl.solve(st, info)
+        steps.append(Step(c.meas.copy(), c.w0.copy(), c.dw.copy()))
+        since_ok = 0 if res.ok else since_ok + 1
+        if ctrl.has_plan:
+            angle, tb = ctrl.command(steps_ahead=1 + since_ok)
+        else:
+            angle, tb = st.road_wheel_angle_rad, (0.0, 0.0, 0.0, 0.0)
+        sim.set_command(angle, tb)
+        sim.advance(limits.ECU_CYCLE_S)
+    return ctrl, steps
+
+
+def replay(ctrl, steps: list[Step], gap_s: float) -> dict:
+    """Solve every recorded step again; per-phase times [ms], QP iterations, solution error."""
+    c, nx = ctrl._c, ctrl.layout.nx
+    times = {phase: np.empty(len(steps)) for phase in PHASES}
+    qp_iterations = np.empty(len(steps), dtype=int)
+    max_diff = 0.0
+    perf = time.perf_counter
+    for i, step in enumerate(steps):
+        if gap_s > 0:
+            time.sleep(gap_s)
+        c.meas[:] = step.meas
+        if c.online():                  # the preparation's x_0 and p from the snapshot (not timed:
+            raise RuntimeError(f"step {i}: online() failed")   # the ECU does it before the prep)
+        c.w0[:] = step.w0
+        t0 = perf()
+        rc_prep = c.prep()
+        t1 = perf()
+        rc_online = c.online_tick()
+        np.subtract(c.x0, c.w0[:nx], out=c.dlbx[:nx])
+        c.dubx[:nx] = c.dlbx[:nx]
+        t2 = perf()
+        rc_qp = c.qp()
+        t3 = perf()
+        if rc_prep or rc_online:
+            raise RuntimeError(f"step {i}: prep rc {rc_prep}, online rc {rc_online}")
+        c.lib.hil_qp_stats(c._stats)
+        qp_iterations[i] = int(c._stats[1])
+        times["prep"][i], times["qp"][i] = (t1 - t0) * 1e3, (t3 - t2) * 1e3
+        times["feedback"][i] = (t3 - t1) * 1e3
+        times["solve"][i] = (t3 - t0) * 1e3
+        if rc_qp == 0:
+            max_diff = max(max_diff, float(np.max(np.abs(c.dw - step.dw))))
+        else:
+            max_diff = float("inf")
+    return {"times_ms": times, "qp_iterations": qp_iterations, "max_solution_diff": max_diff}
+
+
+def save(path, steps: list[Step]) -> None:
+    """Keep a recorded sequence (npz), e.g. to check a changed solver against today's solutions."""
+    np.savez_compressed(path, meas=np.array([s.meas for s in steps]), w0=np.array([s.w0 for s in steps]),
+                        dw=np.array([s.dw for s in steps]))
+
+
+def load(path, ctrl) -> list[Step]:
+    """A sequence saved by save(); refused in one line if it is of another problem size."""
+    with np.load(path) as z:
+        meas, w0, dw = z["meas"], z["w0"], z["dw"]
+    nw = ctrl._c.w0.size
+    if w0.shape[1:] != (nw,) or dw.shape != w0.shape or meas.shape[1:] != ctrl._c.meas.shape:
+        raise ValueError(f"{path}: a recording of another problem ({w0.shape[1:]} variables, this solver has {nw})")
+    return [Step(m, w, d) for m, w, d in zip(meas, w0, dw)]
+
+
+def bench(controller_name: str = "planar", scenario: str = "nominal", controller=None, progress: bool = True,
+          reference=None, save_to=None, max_steps: int | None = None) -> tuple[dict, dict]:
+    """Record once (or load `reference`), replay in both regimes; the figures as a flat dict
+    (see module docstring) and the per-solve times per regime."""
+    if reference is not None:
+        from ecu.controller import Controller
+        ctrl = controller or Controller.load(controller_name, build_if_missing=True, progress=progress)
+        ctrl.warm_up()
+        steps = load(reference, ctrl)
+    else:
+        ctrl, steps = record(controller_name, scenario, controller, progress)
+    steps = steps[:max_steps] if max_steps else steps
+    if save_to is not None:
+        save(save_to, steps)
+    out = {"controller": controller_name, "scenario": scenario, "solves": len(steps)}
+    series = {}
+    for regime, gap in REGIMES.items():
+        r = replay(ctrl, steps, gap)
+        series[regime] = r["times_ms"]
+        for phase in PHASES:
+            t = r["times_ms"][phase]
+            for stat, value in (("p50", np.percentile(t, 50)), ("p99", np.percentile(t, 99)), ("max", t.max())):
+                out[f"{regime}_{phase}_ms_{stat}"] = round(float(value), 4)
+        out["qp_iterations_p50"] = float(np.median(r["qp_iterations"]))
+        out["qp_iterations_max"] = int(r["qp_iterations"].max())
+        out["max_solution_diff"] = max(out.get("max_solution_diff", 0.0), r["max_solution_diff"])
+    return out, series
+
+
+def plot(series: dict, path) -> str:
+    from tools import plots
+    return str(plots.solver_phases(path, series, PHASES))
+
+
+def format_table(r: dict) -> str:
+    lines = [f"solver-bench {r['controller']} on {r['scenario']}: {r['solves']} recorded solves, "
+             f"QP iterations p50 {r['qp_iterations_p50']:g} max {r['qp_iterations_max']}, "
+             f"max |dw - recorded| {r['max_solution_diff']:.2e}",
+             f"{'regime':<8}{'phase':<10}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}"]
+    for regime in REGIMES:
+        for phase in PHASES:
+            lines.append(f"{regime:<8}{phase:<10}" + "".join(f"{r[f'{regime}_{phase}_ms_{s}']:>9.3f}"
+                                                           for s in ("p50", "p99", "max")))
+    return "\n".join(lines)
+
+
+def main(args) -> int:
+    from plant.scenario import ScenarioError
+    try:
+        r, series = bench(args.controller, args.scenario, reference=args.reference, save_to=args.save)
+    except (ScenarioError, ValueError, OSError) as exc:
+        print(f"hil solver-bench: {exc}", file=sys.stderr)
+        return 2
+    if args.plot:
+        r["plot"] = plot(series, args.plot)
+    print(json.dumps(r) if args.json else format_table(r) + (f"\nplot: {r['plot']}" if args.plot else ""))
+    return 0
