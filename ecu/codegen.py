@@ -196,17 +196,3 @@ def build(controller: str, progress: bool = True, force: bool = False) -> Path:
             if tmp.exists():
                 shutil.rmtree(tmp, ignore_errors=True)
     return so
-
-
-def main(argv=None):
-    import argparse
-    ap = argparse.ArgumentParser(description="build the NMPC solver libraries")
-    ap.add_argument("controllers", nargs="*", default=list(L.CONTROLLERS))
-    ap.add_argument("--force", action="store_true")
-    a = ap.parse_args(argv)
-    for c in a.controllers:
-        print(build(c, progress=True, force=a.force))
-
-
-if __name__ == "__main__":
-    main()

@@ -103,7 +103,7 @@ class Controller:
         so = codegen.library_path(name)
         if not so.exists():
             if not build_if_missing:
-                raise FileNotFoundError(f"no solver built for {name!r} at {so}; run `python -m ecu.codegen {name}`")
+                raise FileNotFoundError(f"no solver built for {name!r} at {so}; run `ecu build {name}`")
             so = codegen.build(name, progress=progress)
         return cls(name, so)
 

@@ -6,13 +6,11 @@ differential brake pulses, so tyres work in the combined-slip range and the brak
 are active. Every step's truth row is appended to a TruthRecorder (in-memory chunks); the CSV
 formatting at close is timed separately (csv_write_s) because a real-time plant defers it.
 
-    python -m plant.bench [--seconds S] [--scenario NAME]   prints the JSON
+    plant bench [--scenario NAME] [--json]
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
 import os
 import tempfile
@@ -84,17 +82,3 @@ def run_bench(scenario: str = "nominal", seconds: float | None = None, dt_s: flo
         "truth_columns": len(sim.truth_columns),
         "final_state_finite": finite,
     }
-
-
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m plant.bench", description=__doc__.splitlines()[0])
-    ap.add_argument("--scenario", default="nominal")
-    ap.add_argument("--seconds", type=float, default=None, help="simulated time (default: the scenario's duration)")
-    ap.add_argument("--dt", type=float, default=0.001, help="integration step [s]")
-    args = ap.parse_args(argv)
-    print(json.dumps(run_bench(args.scenario, args.seconds, args.dt), indent=2))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -102,10 +102,10 @@ def main(args) -> int:
     return 0 if result["lost"] == 0 and result["rejected"] == 0 else 1
 
 
-if __name__ == "__main__":
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--peer", action="store_true")
-    ap.add_argument("--bus", default="loopback")
+if __name__ == "__main__":   # the peer process that check() starts; users run `hil bus-check`
+    ap = argparse.ArgumentParser(prog="python -m tools.bus_check")
+    ap.add_argument("--peer", action="store_true", required=True)
+    ap.add_argument("--bus", required=True)
     ap.add_argument("--duration", type=float, default=3.0)
     a = ap.parse_args()
-    raise SystemExit(peer(a.bus, a.duration) if a.peer else main(argparse.Namespace(bus=a.bus, duration=a.duration, json=True)))
+    raise SystemExit(peer(a.bus, a.duration))

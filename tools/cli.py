@@ -1,99 +1,49 @@
-"""`hil`: the user tools around ECU and plant."""
+"""`hil`: the user tools around ECU and plant. One module per subcommand in tools/commands/."""
 
 import argparse
 import sys
 
+from dbc.cli_policy import add_debug_argument, run
+from tools.commands import (analyze, bench, bus_check, campaign, dbc_report, demo, monitor, record, solver_bench,
+                            timing_bench, vcan)
+
 DESCRIPTION = """User tools of the HIL NMPC prototype.
 
-  demo        build what is missing, bring up the bus, run plant + ECU + recorder, report
-  record      write every frame of a bus to a candump -L log (or .asc/.blf by extension)
-  analyze     timing and control KPIs (and plots) from a trace and the DBC
-  campaign    run the paper's scenario sets for several controllers; report beside the paper
-  vcan        bring vcan0 up (`hil vcan up`) or say why it cannot (`hil vcan status`)
-  bus-check   two processes exchange protected frames; round trip, losses, rejections
-  dbc-report  messages, senders, cycle times, bus load, unprotected messages
+  demo          build what is missing, bring up the bus, run plant + ECU + recorder, report
+  record        write every frame of a bus to a candump -L log (or .asc/.blf by extension)
+  analyze       timing and control KPIs (and plots) from a trace and the DBC
+  campaign      run the paper's scenario sets for several controllers; report beside the paper
+  monitor       live terminal view of the ECU's mode, counters, solve time, latency, tracking, bus load
+  vcan          bring vcan0 up (`hil vcan up`) or say why it cannot (`hil vcan status`)
+  bus-check     two processes exchange protected frames; round trip, losses, rejections
+  dbc-report    messages, senders, cycle times, bus load, unprotected messages
   timing-bench  the demo N times: latency, period jitter, solve time per run, against the targets
-  monitor     live terminal view of the ECU's mode, counters, solve time, latency, tracking, bus load
   solver-bench  the C solver alone on a recorded closed-loop sequence: phase times, iterations, solution check
-  bench       closed loop in one process against the plant model (no bus): solve times and KPIs
+  bench         closed loop in one process against the plant model (no bus): solve times and KPIs
 
 Bus specs (--bus): socketcan:vcan0 | loopback[:PORT] | auto | interface=NAME,channel=CH[,bitrate=N]
 """
 
+COMMANDS = (demo, record, analyze, campaign, monitor, vcan, bus_check, dbc_report, timing_bench, solver_bench, bench)
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hil", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_debug_argument(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-
-    p = sub.add_parser("demo", help="run plant, ECU and recorder on a bus in real time and report")
-    p.add_argument("--bus", default="auto", help="bus spec (default auto: vcan0 if usable, else loopback)")
-    p.add_argument("--scenario", default="nominal", help="scenario name (`plant scenarios`) or file")
-    p.add_argument("--controller", default="planar", help="planar | nl-bicycle | lin-bicycle")
-    p.add_argument("-o", "--output", default="out/demo", help="directory for trace, truth, summaries, plots")
-    p.add_argument("--json", action="store_true", help="print the report as JSON")
-
-    p = sub.add_parser("record", help="record a bus to a candump -L log")
-    p.add_argument("--bus", default="auto")
-    p.add_argument("-o", "--output", required=True, help="output file; .log = candump -L, .asc, .blf, .csv")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: until Ctrl-C)")
-
-    p = sub.add_parser("analyze", help="timing and control KPIs from a trace")
-    p.add_argument("trace", help="candump -L log or any python-can log (.log .asc .blf .csv, .gz)")
-    p.add_argument("--dbc", default=None, help="DBC file (default: the project's dbc/hil_nmpc.dbc)")
-    p.add_argument("--truth", default=None, help="plant ground-truth CSV for g-g and Kamm-circle KPIs")
-    p.add_argument("--json", action="store_true")
-    p.add_argument("--plots", default=None, metavar="DIR", help="write PNG plots to DIR")
-    p.add_argument("--warmup", type=float, default=0.0, metavar="S", help="leave the first S seconds out of the ECU timing statistics")
-
-    p = sub.add_parser("campaign", help="run scenario sets x controllers; report.md + results.json")
-    p.add_argument("--set", default="all", help="1 | 2 | 3 | 4 | prebrake | all")
-    p.add_argument("--scenarios", default=None, help="comma-separated scenario names or .toml files instead of --set")
-    p.add_argument("--controllers", default="planar,nl-bicycle,lin-bicycle")
-    p.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"))
-    p.add_argument("--jobs", type=int, default=2)
-    p.add_argument("-o", "--output", required=True, metavar="DIR")
-
-    p = sub.add_parser("vcan", help="bring up vcan0 or tell why not")
-    p.add_argument("action", choices=("up", "status"))
-    p.add_argument("--channel", default="vcan0")
-
-    p = sub.add_parser("bus-check", help="round trip of protected frames between two processes")
-    p.add_argument("--bus", default="auto")
-    p.add_argument("--duration", type=float, default=3.0)
-    p.add_argument("--json", action="store_true")
-
-    p = sub.add_parser("timing-bench", help="repeat the real-time demo; ECU timing figures per run and over runs")
-    p.add_argument("--runs", type=int, default=5)
-    p.add_argument("--bus", default="loopback", help="bus spec (default loopback, as the ECU targets are set on)")
-    p.add_argument("--scenario", default="nominal")
-    p.add_argument("--controller", default="planar")
-    p.add_argument("-o", "--output", default="out/timing", metavar="DIR")
-    p.add_argument("--ecu-arg", action="append", metavar="ARG",
-                   help="pass ARG to `ecu run` (repeatable), e.g. --ecu-arg=--speculate-lead-ms=0")
-    p.add_argument("--json", action="store_true")
-
-    p = sub.add_parser("dbc-report", help="DBC messages, cycle times, bus load at 500 kbit/s")
-    p.add_argument("--dbc", default=None)
-    p.add_argument("--json", action="store_true")
-
-    p = sub.add_parser("monitor", help="live view of a running ECU and plant on a bus (Ctrl-C ends)")
-    p.add_argument("--bus", default="auto", help="bus spec of the running demo or bench")
-    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
-
-    p = sub.add_parser("solver-bench", help="the C solver replayed on a recorded closed loop, back to back and 35 ms apart")
-    p.add_argument("--controller", default="planar", choices=("planar", "nl-bicycle", "lin-bicycle"))
-    p.add_argument("--scenario", default="nominal", help="scenario name (`plant scenarios`) or file")
-    p.add_argument("--plot", default=None, metavar="PNG", help="write box plots of the phase times here")
-    p.add_argument("--save", default=None, metavar="NPZ", help="keep the recorded sequence (inputs and solutions)")
-    p.add_argument("--reference", default=None, metavar="NPZ",
-                   help="replay a sequence saved earlier instead of recording one, and check against its solutions")
-    p.add_argument("--json", action="store_true")
-
-    p = sub.add_parser("bench", help="closed-loop solve times and KPIs (one process, no bus)")
-    p.add_argument("--controller", default="planar", choices=("planar", "nl-bicycle", "lin-bicycle"))
-    p.add_argument("--scenario", default="nominal", help="scenario name (`plant scenarios`) or file")
-    p.add_argument("--json", action="store_true")
+    for command in COMMANDS:
+        command.add_subparser(sub)
     return parser
+
+
+def domain_errors() -> tuple:
+    """The errors a user fixes (one line, status 2); imported late, as the commands are."""
+    from dbc.bus import BusSpecError
+    from dbc.codec import ContractError
+    from plant.params import ParamsError
+    from plant.scenario import ScenarioError
+    from tools.analyze import AnalyzeError
+    return (BusSpecError, ContractError, ScenarioError, ParamsError, AnalyzeError, OSError)
 
 
 def main(argv=None) -> int:
@@ -102,43 +52,7 @@ def main(argv=None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
-    if args.command == "demo":
-        from tools import demo
-        return demo.main(args)
-    if args.command == "record":
-        from tools import record
-        return record.main(args)
-    if args.command == "analyze":
-        from tools import analyze
-        return analyze.main(args)
-    if args.command == "campaign":
-        from tools import campaign
-        return campaign.main(args)
-    if args.command == "vcan":
-        from tools import vcan
-        ok, message = (vcan.vcan_up if args.action == "up" else vcan.vcan_status)(args.channel)
-        print(message, file=sys.stdout if ok else sys.stderr)
-        return 0 if ok else 1
-    if args.command == "bus-check":
-        from tools import bus_check
-        return bus_check.main(args)
-    if args.command == "timing-bench":
-        from tools import timing_bench
-        return timing_bench.main(args)
-    if args.command == "dbc-report":
-        from tools import dbc_report
-        return dbc_report.main(args)
-    if args.command == "monitor":
-        from tools import monitor
-        return monitor.main(args)
-    if args.command == "solver-bench":
-        from tools import solver_bench
-        return solver_bench.main(args)
-    if args.command == "bench":
-        from tools import closed_loop
-        return closed_loop.main(args)
-    parser.error(f"unknown command {args.command}")
-    return 2
+    return run(f"hil {args.command}", args, domain_errors())
 
 
 if __name__ == "__main__":

@@ -4,7 +4,6 @@ Backs ``hil vcan status`` and ``hil vcan up`` (see :func:`main_status` and
 :func:`main_up`), and is used by the vcan test to decide between running
 natively and booting a VM (``tools/vm.py``).
 
-Also runnable on its own: ``python -m tools.vcan {status,up} [--channel vcan0]``.
 
 Everything here is local to this machine: SocketCAN sockets and ``ip link``
 only, no network traffic.
@@ -23,7 +22,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-__all__ = ["vcan_status", "vcan_up", "main_status", "main_up", "main"]
+__all__ = ["vcan_status", "vcan_up", "main_status", "main_up"]
 
 ARPHRD_CAN = 280  # /sys/class/net/<if>/type of a CAN interface
 IFF_UP = 0x1
@@ -219,22 +218,3 @@ def main_up(args: argparse.Namespace) -> int:
     else:
         print(msg, file=sys.stdout if ok else sys.stderr)
     return 0 if ok else 1
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    """Options shared by ``status`` and ``up`` (for tools/cli.py to reuse)."""
-    p.add_argument("--channel", default="vcan0", help="SocketCAN interface (default vcan0)")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m tools.vcan", description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    add_arguments(sub.add_parser("status", help="is the channel usable natively?"))
-    add_arguments(sub.add_parser("up", help="modprobe vcan, add and set up the channel"))
-    args = ap.parse_args(argv)
-    return main_status(args) if args.cmd == "status" else main_up(args)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

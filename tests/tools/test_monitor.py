@@ -48,6 +48,8 @@ def test_view_shows_the_ecu_status_tracking_error_and_counts_rejections():
 
 @pytest.mark.slow
 def test_monitor_against_ecu_and_plant_processes_on_a_real_bus(tmp_path):
+    from ecu import codegen
+    codegen.build("planar", progress=True)              # a no-op when cached; never inside the run
     text = Path(load_scenario("nominal").path).read_text()
     scenario = tmp_path / "short.toml"
     scenario.write_text("\n".join("duration_s = 2.0" if line.startswith("duration_s") else line

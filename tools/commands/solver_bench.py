@@ -1,0 +1,18 @@
+from tools.commands.common import add_controller_argument, add_scenario_argument
+
+
+def add_subparser(sub):
+    p = sub.add_parser("solver-bench", help="the C solver replayed on a recorded closed loop, back to back and 35 ms apart")
+    add_controller_argument(p)
+    add_scenario_argument(p)
+    p.add_argument("--plot", default=None, metavar="PNG", help="write box plots of the phase times here")
+    p.add_argument("--save", default=None, metavar="NPZ", help="keep the recorded sequence (inputs and solutions)")
+    p.add_argument("--reference", default=None, metavar="NPZ",
+                   help="replay a sequence saved earlier instead of recording one, and check against its solutions")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_run)
+
+
+def _run(args) -> int:
+    from tools import solver_bench
+    return solver_bench.main(args)
