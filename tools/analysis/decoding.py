@@ -1,0 +1,111 @@
+"""Decoding a trace for `hil analyze`: every frame through the receive checks the ECU and the
+plant use (dbc.codec.Receiver, the frame timestamps as the clock); state samples, scenario
+announcements and command pairs assembled as dbc.messages does for both processes."""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dbc.codec import Receiver
+from dbc.contract import ScenarioInfo, VehicleState
+from dbc.messages import Command, command_assembler, scenario_assembler, state_assembler
+from tools.dbc_report import frame_bits_worst_case
+
+
+@dataclass
+class DecodedTrace:
+    """What the trace holds, on bus time relative to its first frame (t0, an absolute timestamp)."""
+    t0: float = 0.0
+    frame_times: dict[str, list[float]] = field(default_factory=dict)   # per DBC message, every frame on the wire
+    unknown_times: list[float] = field(default_factory=list)            # frames of no DBC message
+    frame_bits: float = 0.0                                             # worst-case stuffed bits of all frames
+    t_first: float | None = None
+    t_last: float | None = None
+    states: list[tuple[float, VehicleState]] = field(default_factory=list)     # complete VEH_* samples
+    scenarios: list[tuple[float, ScenarioInfo]] = field(default_factory=list)  # complete SCN_* announcements
+    commands: list[tuple[float, Command]] = field(default_factory=list)        # complete command pairs
+    status: list[tuple[float, dict]] = field(default_factory=list)             # ECU_STATUS values
+    counters: list[tuple[float, dict]] = field(default_factory=list)           # ECU_COUNTERS values
+    timing: list[tuple[float, dict]] = field(default_factory=list)             # ECU_TIMING values
+    ecu_ref: list[tuple[float, dict]] = field(default_factory=list)            # ECU_REF values
+    receiver: dict = field(default_factory=dict)                               # Receiver.stats()
+
+    @property
+    def duration_s(self) -> float:
+        return (self.t_last or 0.0) - (self.t_first or 0.0)
+
+
+def decode(frames, contract) -> DecodedTrace:
+    """Validate and decode every frame; assemble state samples, scenario and commands."""
+    t0 = None
+    for msg in frames:
+        if msg.timestamp is not None:
+            t0 = msg.timestamp
+            break
+    t0 = t0 or 0.0
+    receiver = Receiver(contract, clock=lambda: 0.0)
+    states, scenarios, commands = state_assembler(), scenario_assembler(), command_assembler()
+    out = DecodedTrace(t0=t0)
+    by_id = contract.by_id
+    for msg in frames:
+        t = (msg.timestamp or 0.0) - t0
+        out.t_first = t if out.t_first is None else min(out.t_first, t)
+        out.t_last = t if out.t_last is None else max(out.t_last, t)
+        if not msg.is_error_frame:
+            out.frame_bits += frame_bits_worst_case(len(msg.data or b""), msg.is_extended_id)
+        spec = by_id.get(msg.arbitration_id)
+        if spec is not None and not msg.is_extended_id and not msg.is_error_frame and not msg.is_remote_frame:
+            out.frame_times.setdefault(spec.name, []).append(t)
+        else:
+            out.unknown_times.append(t)
+        accepted = receiver.feed(msg, now=t)
+        if accepted is None:
+            continue
+        name, values, counter = accepted
+        sample = states.feed(name, values, counter)
+        if sample is not None:
+            out.states.append((t, sample))
+        info = scenarios.feed(name, values, counter)
+        if info is not None:
+            out.scenarios.append((t, info))
+        cmd = commands.feed(name, values, counter)
+        if cmd is not None:
+            out.commands.append((t, cmd))
+        if name == "ECU_STATUS":
+            out.status.append((t, values))
+        elif name == "ECU_COUNTERS":
+            out.counters.append((t, values))
+        elif name == "ECU_TIMING":
+            out.timing.append((t, values))
+        elif name == "ECU_REF":
+            out.ecu_ref.append((t, values))
+    out.receiver = receiver.stats()
+    return out
+
+
+def state_arrays(decoded) -> dict | None:
+    """Arrays of the state samples, one per plant step, sorted by simulation time."""
+    samples = decoded.states
+    if not samples:
+        return None
+    seen, rows = set(), []
+    for t, s in samples:
+        if s.plant_step in seen:
+            continue
+        seen.add(s.plant_step)
+        rows.append((t, s))
+    rows.sort(key=lambda r: r[1].sim_time_s)
+    s = [r[1] for r in rows]
+    a = {"t_bus": np.array([r[0] for r in rows]), "t": np.array([v.sim_time_s for v in s])}
+    for key in ("x_m", "y_m", "yaw_rad", "vx_mps", "vy_mps", "yaw_rate_radps", "road_wheel_angle_rad", "ax_mps2",
+                "ay_mps2", "drive_torque_nm"):
+        a[key] = np.array([getattr(v, key) for v in s], dtype=float)
+    a["brake_torque_nm"] = np.array([v.brake_torque_nm for v in s], dtype=float).reshape(-1, 4)
+    a["yaw_rad"] = np.unwrap(a["yaw_rad"])
+    return a
+
+
+def bus_to_sim(st, t_bus):
+    """Map bus times to simulation time through the state samples (monotone in both)."""
+    order = np.argsort(st["t_bus"])
+    return np.interp(t_bus, st["t_bus"][order], st["t"][order])

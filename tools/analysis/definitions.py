@@ -1,0 +1,25 @@
+"""What every KPI of `hil analyze` means: printed under 'definitions' by `hil analyze --json`,
+and explained at length in docs/ (KPI conventions)."""
+
+DEFINITIONS = {
+    "time_base": "control KPIs on plant simulation time (plant_step * plant_dt); bus timing on frame timestamps",
+    "window": "control KPIs from the lane-change trigger (first sample with CG x >= trigger_x) to the end of the trace",
+    "overshoot_pct": "M_p = max(0, max(y) - y_final) / |y_final - y_trigger| * 100, y_final = last y (MATLAB stepinfo)",
+    "overshoot_vs_ref_pct": "as overshoot_pct but with the reference's final value as y_final",
+    "rise_s": "T_r: first reach of 90 % minus first reach of 10 % of the step y_trigger -> y_final",
+    "settling_s": "T_s: from the trigger until |y - y_final| stays within 2 % of the step for good",
+    "y_rms_m/psi_rms_rad/r_rms_radps": "sqrt(mean(e^2)) of y - y_ref, wrap(yaw - psi_ref), r - r_ref; reference "
+                                       "rebuilt with dbc.reference.lane_change_reference at the measured x and vx",
+    "*_nrmse_pct": "RMS / max|reference| * 100 over the same window",
+    "dtc_m": "lateral distance lead left-rear corner -> SV right-front corner when that corner reaches the lead's "
+             "rear x; 0 on any footprint overlap (SV: width 1.8 m, CG-front 1.95 m, CG-rear 2.65 m, yaw-oriented)",
+    "d_off_m": "y_ref - y at the last sample",
+    "ay_max_mps2": "max |a_y| of VEH_STEER_ACC over the whole trace",
+    "beta": "beta = atan(vy / vx); beta rate by central differences on simulation time",
+    "period_ms_*": "ECU_STEER_CMD to ECU_STEER_CMD on frame timestamps after the warm-up; p99_dev = p99 |period - 35 ms|",
+    "latency_ms_*": "command (ECU_STEER_CMD completing a command pair) minus the latest complete state sample before it",
+    "deadline_misses/fallback_cycles": "sum of the increments of the ECU_COUNTERS counters over the trace "
+                                       "(= last - first while they do not saturate)",
+    "jitter_ms_p99": "per message, p99 |period - DBC cycle time|",
+    "bus_load_pct": "frames x worst-case stuffed bits (tools.dbc_report.frame_bits_worst_case) / duration / 500 kbit/s",
+}

@@ -1,0 +1,161 @@
+"""Reading traces and truth files for `hil analyze`: candump -L text (ours and can-utils') and
+whatever python-can's LogReader reads; bad lines and broken records are counted, never fatal."""
+
+import csv
+import gzip
+import io
+import math
+import re
+from collections import Counter
+from pathlib import Path
+
+import can
+import numpy as np
+
+from dbc import limits
+
+# Bad-frame kinds of the reader, before the receive checks (whose kinds are dbc.codec.REJECT_KINDS).
+GARBLED = "garbled_line"          # a .log line that is not a candump -L frame
+READER_ERROR = "reader_error"     # the python-can reader of a binary/other format raised; rest unread
+
+# candump -L line: "(1700000000.123456) vcan0 123#0011223344556677" (hil record / python-can's
+# canutils writer add " R" or " T"). Also accepted: 8-digit extended ids, remote "#R[dlc]",
+# CAN FD "##<flags><data>"; the receive checks then reject what the DBC does not define.
+CANDUMP_LINE = re.compile(
+    r"^\(\s*\d+(?:\.\d*)?\)\s+\S+\s+(?:[0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})"
+    r"#(?:(?:[0-9A-Fa-f]{2}){0,8}|R\d{0,2}|#[0-9A-Fa-f](?:[0-9A-Fa-f]{2}){0,64})(?:\s+[RTrt])?$")
+
+
+class AnalyzeError(Exception):
+    """A file cannot be read; one line for the user."""
+
+
+def _open_text(path: Path):
+    if path.suffix.lower() == ".gz":
+        return io.TextIOWrapper(gzip.open(path, "rb"), encoding="utf-8", errors="replace")
+    return open(path, encoding="utf-8", errors="replace")
+
+
+def _is_candump_text(path: Path) -> bool:
+    suffixes = [s.lower() for s in path.suffixes]
+    if suffixes[-1:] == [".log"] or suffixes[-2:] == [".log", ".gz"]:
+        return True
+    known = {".asc", ".blf", ".csv", ".db", ".mf4", ".trc", ".gz"}
+    if suffixes and suffixes[-1] in known:
+        return False
+    try:                                          # no known extension: sniff for candump lines
+        with _open_text(path) as f:
+            for _, line in zip(range(50), f):
+                if CANDUMP_LINE.match(line.strip()):
+                    return True
+    except (OSError, UnicodeError, EOFError):
+        return False
+    return False
+
+
+def read_trace(path) -> tuple[list, Counter]:
+    """All frames of a trace (in file order) and the bad-line counts of the reader."""
+    path = Path(path)
+    if not path.is_file():
+        raise AnalyzeError(f"trace not found: {path}")
+    bad = Counter()
+    frames = []
+    if _is_candump_text(path):
+        # Pre-filter the lines ourselves: python-can's CanutilsLogReader aborts (raises) on the
+        # first malformed line, and a candump trace cut by Ctrl-C or with noise must still be
+        # analysed. Good lines go through the library reader; bad ones are counted.
+        good = []
+        try:
+            with _open_text(path) as f:
+                for line in f:
+                    text = line.strip()
+                    if not text:
+                        continue
+                    if CANDUMP_LINE.match(text):
+                        good.append(text)
+                    else:
+                        bad[GARBLED] += 1
+        except (OSError, EOFError, gzip.BadGzipFile) as exc:
+            raise AnalyzeError(f"cannot read trace {path}: {exc}") from None
+        reader = can.CanutilsLogReader(io.StringIO("\n".join(good) + "\n"))
+        frames.extend(_safe_iter(reader, bad))
+        return frames, bad
+    try:
+        reader = can.LogReader(str(path))
+    except ValueError as exc:
+        raise AnalyzeError(f"cannot read trace {path}: {exc}") from None
+    except OSError as exc:
+        raise AnalyzeError(f"cannot read trace {path}: {exc.strerror or exc}") from None
+    except Exception as exc:  # the binary readers raise their own parse errors on a broken header
+        raise AnalyzeError(f"cannot read trace {path}: {type(exc).__name__}: {exc}") from None
+    frames.extend(_safe_iter(reader, bad))
+    try:
+        reader.stop()
+    except Exception:
+        pass
+    return frames, bad
+
+
+def _safe_iter(reader, bad: Counter):
+    """Iterate a python-can reader; a reader exception ends the read and is counted."""
+    it = iter(reader)
+    while True:
+        try:
+            msg = next(it)
+        except StopIteration:
+            return
+        except Exception:
+            bad[READER_ERROR] += 1
+            return
+        yield msg
+
+
+def load_truth(path) -> dict:
+    """Plant ground-truth CSV -> {lower-case column name: float array}.
+
+    Used columns (any that exist): a time column (time_s, t_s, sim_time_s, time, t); per wheel
+    w in fl/fr/rl/rr the forces fx_w_n, fy_w_n, fz_w_n (also fx_w / w_fx / fxw); optional mu_w or
+    mu; accelerations ax_mps2/ay_mps2 (or ax/ay). Non-numeric cells become NaN.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise AnalyzeError(f"truth CSV not found: {path}")
+    try:
+        with open(path, newline="", encoding="utf-8", errors="replace") as f:
+            rows = list(csv.reader(row for row in f if not row.lstrip().startswith("#")))
+    except OSError as exc:
+        raise AnalyzeError(f"cannot read truth CSV {path}: {exc.strerror or exc}") from None
+    if not rows:
+        raise AnalyzeError(f"truth CSV {path} is empty")
+    header = [h.strip().lower() for h in rows[0]]
+    data = {}
+    for j, name in enumerate(header):
+        col = []
+        for row in rows[1:]:
+            try:
+                col.append(float(row[j]))
+            except (IndexError, ValueError):
+                col.append(math.nan)
+        data[name] = np.asarray(col, dtype=float)
+    return data
+
+
+def truth_column(truth: dict, *names):
+    for n in names:
+        if n in truth:
+            return truth[n]
+    return None
+
+
+def truth_wheels(truth: dict, mu_default: float) -> dict:
+    """{wheel: (fx, fy, fz, mu)} for the wheels whose three forces the truth CSV has."""
+    wheels = {}
+    for w in limits.WHEELS:
+        comps = []
+        for c in "xyz":
+            comps.append(truth_column(truth, f"f{c}_{w}_n", f"f{c}_{w}", f"{w}_f{c}_n", f"{w}_f{c}", f"f{c}{w}"))
+        if any(v is None for v in comps):
+            continue
+        mu = truth_column(truth, f"mu_{w}", "mu")
+        wheels[w] = (*comps, mu if mu is not None else np.full_like(comps[0], mu_default))
+    return wheels
