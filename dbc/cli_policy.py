@@ -27,6 +27,9 @@ def run(prog: str, args, domain_errors: tuple[type[BaseException], ...]) -> int:
     """Run `args.func(args)` under the policy; returns the exit status."""
     try:
         return int(args.func(args) or 0)
+    except BrokenPipeError:             # `hil analyze ... | head`: the reader has what it wanted
+        sys.stderr.close()
+        return 0
     except domain_errors as exc:
         if getattr(args, "debug", False):
             traceback.print_exc()
