@@ -23,7 +23,6 @@ converge or whose plan is not finite is never used: the last feasible plan stays
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -106,9 +105,6 @@ class Controller:
                 raise FileNotFoundError(f"no solver built for {name!r} at {so}; run `ecu build {name}`")
             so = codegen.build(name, progress=progress)
         return cls(name, so)
-
-    def meta(self) -> dict:
-        return json.loads((self.so_path.parent / "meta.json").read_text())
 
     # --- state ----------------------------------------------------------------------------
     def note_issued(self, brake_torque_nm) -> None:

@@ -37,10 +37,8 @@ class Outcome:
     plan: np.ndarray | None   # (N, 5): road-wheel angle and four brake torques for steps 1..N
     error: str | None
     injected_failure: bool
-    injected_delay: bool
     started_s: float = 0.0    # monotonic: the worker picked the job up
     ready_s: float = 0.0      # monotonic: the command was ready (C call returned, injected delay served)
-    finished_s: float = 0.0   # monotonic: the outcome (plan included) was ready
     sent_s: float | None = None   # monotonic: its command frames were handed to the bus by the worker
 
 
@@ -164,7 +162,7 @@ class SolverWorker:
             self.solve_times_s[self.solves % len(self.solve_times_s)] = result.solve_time_s
             self.feedback_times_s[self.solves % len(self.feedback_times_s)] = result.feedback_time_s
             self.solves += 1
-        return Outcome(job, result, plan, error, injected_failure, injected_delay, started, ready, time.monotonic(), sent)
+        return Outcome(job, result, plan, error, injected_failure, started, ready, sent)
 
     def _run(self):
         while True:

@@ -10,7 +10,7 @@ import numpy as np
 from dbc import limits
 from dbc.reference import lane_change_reference
 from tools import kpi
-from tools.analysis.reading import truth_column, truth_wheels
+from tools.analysis.reading import truth_wheels
 
 CONTROL_KEYS = ("dtc_m", "collision", "overshoot_pct", "settling_s", "rise_s", "y_rms_m", "y_nrmse_pct", "psi_rms_rad",
                 "psi_nrmse_pct", "r_rms_radps", "r_nrmse_pct", "d_off_m", "ay_max_mps2", "beta_max_deg",
@@ -114,8 +114,7 @@ def friction_use(st, info, truth) -> dict:
     out = {"gg": None, "kamm": None, "gg_source": None}
     ax = ay = None
     if truth:
-        ax = truth_column(truth, "ax_mps2", "ax", "a_x_mps2", "a_x")
-        ay = truth_column(truth, "ay_mps2", "ay", "a_y_mps2", "a_y")
+        ax, ay = truth.get("ax_mps2"), truth.get("ay_mps2")   # the plant's names (plant.vehicle.TRUTH_COLUMNS)
         if ax is not None and ay is not None:
             out["gg_source"] = "truth"
     if out["gg_source"] is None and st is not None:

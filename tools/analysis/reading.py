@@ -113,9 +113,9 @@ def _safe_iter(reader, bad: Counter):
 def load_truth(path) -> dict:
     """Plant ground-truth CSV -> {lower-case column name: float array}.
 
-    Used columns (any that exist): a time column (time_s, t_s, sim_time_s, time, t); per wheel
-    w in fl/fr/rl/rr the forces fx_w_n, fy_w_n, fz_w_n (also fx_w / w_fx / fxw); optional mu_w or
-    mu; accelerations ax_mps2/ay_mps2 (or ax/ay). Non-numeric cells become NaN.
+    The columns are the plant's (plant.vehicle.TRUTH_COLUMNS); the analysis uses, where present,
+    the per-wheel forces fx_w_n, fy_w_n, fz_w_n (w in fl/fr/rl/rr) and ax_mps2/ay_mps2.
+    Non-numeric cells become NaN.
     """
     path = Path(path)
     if not path.is_file():
@@ -140,22 +140,14 @@ def load_truth(path) -> dict:
     return data
 
 
-def truth_column(truth: dict, *names):
-    for n in names:
-        if n in truth:
-            return truth[n]
-    return None
-
-
 def truth_wheels(truth: dict, mu_default: float) -> dict:
     """{wheel: (fx, fy, fz, mu)} for the wheels whose three forces the truth CSV has."""
     wheels = {}
     for w in limits.WHEELS:
         comps = []
         for c in "xyz":
-            comps.append(truth_column(truth, f"f{c}_{w}_n", f"f{c}_{w}", f"{w}_f{c}_n", f"{w}_f{c}", f"f{c}{w}"))
+            comps.append(truth.get(f"f{c}_{w}_n"))     # the plant's names (plant.vehicle.TRUTH_COLUMNS)
         if any(v is None for v in comps):
             continue
-        mu = truth_column(truth, f"mu_{w}", "mu")
-        wheels[w] = (*comps, mu if mu is not None else np.full_like(comps[0], mu_default))
+        wheels[w] = (*comps, np.full_like(comps[0], mu_default))
     return wheels
