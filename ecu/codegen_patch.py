@@ -4,7 +4,7 @@ Each patch finds an exact anchor line and raises PatchError when it is missing, 
 CasADi upgrade that changes the generated code stops the build instead of silently
 shipping an unpatched solver (tests/ecu/test_codegen_patch.py checks this).
 
-1. REQUIRED (perf-probe step 7): the generated HPIPM call fills `struct
+1. REQUIRED (docs/models.md §5): the generated HPIPM call fills `struct
    d_ocp_qp_ipm_arg` field by field and never initialises dual_gap_max, lam0_min,
    t0_min, t0_init and update_fact_exit, which stay stack garbage; HPIPM then never meets
    its exit test (every QP to iter_max, status 1). Fix: call

@@ -1,4 +1,4 @@
-"""Dugoff-scaled cornering stiffness from measured signals (paper-notes §2.5, B.15-B.25).
+"""Dugoff-scaled cornering stiffness from measured signals (docs/models.md §3.4; paper Appendix B, (B.15)-(B.25)).
 
 The prediction models use F_y = C_alpha^non * alpha with C_alpha^non = C_alpha f(lambda)/(1-kappa)
 held constant over the horizon: it needs the wheel speeds (slip ratio kappa), which are

@@ -3,7 +3,7 @@
 No CasADi here (the runtime imports it). The generator (ecu.ocp) builds its symbols
 in exactly this order, and the runtime fills the C solver's buffers from it.
 
-Decision vector, stage-wise (perf-probe recipe step 1): w = [x_0, u_0, x_1, u_1, ...,
+Decision vector, stage-wise (docs/models.md §4.1): w = [x_0, u_0, x_1, u_1, ...,
 x_{N-1}, u_{N-1}, x_N], where u_k = [controls, slacks]. The slacks of stage k relax the
 soft path constraints on x_k (k = 1..N-1); x_0 is pinned (lbx = ubx) and x_N carries no
 path constraint (it has no slack and the terminal cost already pulls it back).

@@ -1,7 +1,7 @@
 """Prediction models (CasADi, build time only): planar double-track and two bicycles.
 
-planar      paper-notes §2 (B.1)-(B.14): 15 states, lateral forces F_y = C_alpha^non * alpha
-            with the Dugoff-scaled per-wheel stiffness as online data (§2.5),
+planar      docs/models.md §3.1, paper (B.1)-(B.14): 15 states, lateral forces F_y = C_alpha^non * alpha
+            with the Dugoff-scaled per-wheel stiffness as online data (docs/models.md §3.4),
             F_x = (T_e - T_b,act)/r_eff, first-order brake lags. Normal loads (22)-(23)
             only feed the constraints (no algebraic loop).
 nl-bicycle  (D.1): axle stiffness C_alpha^non = sum of the axle's two Dugoff-scaled values.

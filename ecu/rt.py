@@ -3,8 +3,8 @@
 SCHED_FIFO and CPU affinity need privileges and a Linux kernel; where they are not
 available the process runs under SCHED_OTHER and says so. GC: everything allocated
 during start-up is frozen (gc.freeze) and automatic collection is off; the runtime
-collects the young generation only in cycle slack (openpilot disables gc with no
-strategy at all, anchor-openpilot.md §5.1 item 3; we keep a bounded collection).
+collects the young generation only in cycle slack (openpilot's real-time processes disable
+gc with no collection at all; we keep a bounded one; docs/timing.md).
 """
 
 import gc

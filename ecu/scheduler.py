@@ -3,8 +3,8 @@
 Never t_prev + period (no drift). The wait sleeps until shortly before the tick and
 spins the rest (time.sleep alone overshoots by 50-100 us and more under load). A tick
 that wakes late is reported with its lateness; a slot that was missed entirely is
-skipped and counted, never queued, so there is no burst catch-up after a stall (the
-C++ RateKeeper's resync policy, anchor-openpilot.md §2.1).
+skipped and counted, never queued, so there is no burst catch-up after a stall (as openpilot's
+RateKeeper resynchronises; docs/timing.md §1).
 """
 
 import time

@@ -1,7 +1,7 @@
 """PNG plots of `hil analyze` and the campaign report (matplotlib, Agg backend, no display).
 
 Each function takes plain arrays, writes one PNG and returns its path. Figure numbers in
-the titles refer to Chowdhri et al. 2021 (paper-notes §7).
+the titles refer to Chowdhri et al. 2021 (docs/README.md has the citation).
 """
 
 import math
@@ -50,7 +50,7 @@ def tracking(path, t, y, y_ref, psi, psi_ref, r, r_ref, t_trigger=None) -> Path:
 def path(path, x, y, yaw, y_ref, info, dtc_index=None, dtc_m=None, collision=False) -> Path:
     """The manoeuvre seen from above (road x-y): the SV's CG path, the
     reference, the lead vehicle, the lanes, and the SV's outline at the DTC instant (the pass of
-    its right-front corner, or the first contact), annotated with the DTC (docs: KPI geometry)."""
+    its right-front corner, or the first contact), annotated with the DTC (docs/kpis.md §3)."""
     from matplotlib.patches import Polygon, Rectangle
     from tools.kpi import footprint_corners
     x, y, yaw = (np.asarray(v, dtype=float) for v in (x, y, yaw))

@@ -3,7 +3,7 @@
 One demo run is ~210 cycles, so its p99 is the 2nd-3rd worst cycle and moves a lot from run
 to run on a shared 2-core machine; this runs the demo (fresh plant, ECU, recorder and bus
 processes each time) `--runs` times and reports every run and the median and worst over the
-runs, beside the ECU issue's targets. It is the benchmark behind the timing changes in the
+runs, beside the ECU's timing targets (docs/timing.md §7). It is the benchmark behind the timing changes in the
 git log; a PNG shows the runs against the targets.
 
     hil timing-bench [--runs 5] [--scenario nominal] [--controller planar] [-o out/timing] [--json]
@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from dbc.limits import ECU_CYCLE_S
 
-# the ECU issue's targets (this machine, loopback bus, nominal scenario, real time)
+# the ECU's timing targets (docs/timing.md §7) (this machine, loopback bus, nominal scenario, real time)
 TARGETS = {"deadline_misses": 0, "period_ms_mean_dev": 0.35, "period_ms_p99_dev": 1.0, "latency_ms_p99": 3.0}
 FIGURES = ("deadline_misses", "period_ms_mean", "period_ms_p99_dev", "ecu_period_ms_p99_dev", "latency_ms_p50",
            "latency_ms_p99", "input_age_ms_p99", "solve_ms_p50", "solve_ms_p99", "feedback_ms_p50", "feedback_ms_p99",

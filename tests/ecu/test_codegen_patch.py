@@ -1,4 +1,4 @@
-"""The REQUIRED HPIPM fix (perf-probe step 7) must apply to what CasADi generates today,
+"""The REQUIRED HPIPM fix (docs/models.md §5) must apply to what CasADi generates today,
 and the generator must refuse to build when it cannot apply it (e.g. after a CasADi
 upgrade that renames the anchor line)."""
 
