@@ -14,6 +14,9 @@ Reference slope (paper-notes §1.2): k = logistic_slope_for_c2(C2, 25 m/s, C1).
   distance x_c are then scaled by k_nominal / k, so the stretched lane change keeps the same
   shape relative to the lead vehicle (a gentler lane change starts proportionally earlier).
   The file holds the nominal 30 m / 26 m; `Scenario` holds the scaled values.
+
+Plant options: `abs = true` switches on the plant's ABS (plant/abs.py) for the run; the key is
+optional and defaults to false, as the paper's brake model has no ABS.
 """
 
 from __future__ import annotations
@@ -59,6 +62,7 @@ class Scenario:
     duration_s: float
     prebrake_decel_mps2: float
     prebrake_duration_s: float
+    abs_enabled: bool = False               # plant option: ABS slip control (plant.abs); off as in the paper
 
     @property
     def prebrake_start_x_m(self) -> float:
@@ -126,7 +130,7 @@ _NUMERIC_KEYS = {
 }
 _INT_KEYS = {"scenario_id": (0, 255), "set": (0, SET_PREBRAKE)}
 _STR_KEYS = {"ref_slope": ("nominal", "from_c2")}
-_OPTIONAL = {"description"}
+_OPTIONAL = {"description", "abs"}        # abs: optional, default false (the paper's brakes have no ABS)
 
 
 def list_scenarios() -> list[str]:
@@ -186,6 +190,9 @@ def load_scenario(name_or_path) -> Scenario:
             raise ScenarioError(f"{path.name}: {key} = {v!r} must be one of {', '.join(map(repr, allowed))}")
         vals[key] = v
     description = raw.get("description", "")
+    abs_enabled = raw.get("abs", False)
+    if not isinstance(abs_enabled, bool):
+        raise ScenarioError(f"{path.name}: abs = {abs_enabled!r} must be true or false")
     if not isinstance(description, str):
         raise ScenarioError(f"{path.name}: description must be a string")
 
@@ -212,6 +219,7 @@ def load_scenario(name_or_path) -> Scenario:
         trigger_gap_m=gap, ref_inflection_after_trigger_m=x_c, lead_length_m=vals["lead_length_m"],
         lead_width_m=vals["lead_width_m"], lead_center_y_m=vals["lead_center_y_m"], lead_in_s=vals["lead_in_s"],
         duration_s=vals["duration_s"], prebrake_decel_mps2=decel, prebrake_duration_s=t_pb,
+        abs_enabled=abs_enabled,
     )
     if sc.duration_s <= sc.trigger_time_s:
         raise ScenarioError(f"{path.name}: duration_s = {sc.duration_s} ends before the trigger at "

@@ -8,7 +8,10 @@ lagged load-transfer accelerations. Wheel order fl, fr, rl, rr (dbc.limits.WHEEL
 Forces: Magic Formula tyres with combined slip and load dependence (plant.tyre) at quasi-static
 wheel loads (longitudinal + lateral transfer with roll-centre heights and roll-stiffness split,
 paper eq. (22)-(23)); aerodynamic drag; rolling resistance as a wheel torque; cross-wind side
-force and yaw moment (paper-notes §8.1); front-wheel drive from a PI speed controller.
+force and yaw moment (paper-notes §8.1); front-wheel drive from a PI speed controller that
+yields to braking (zero drive torque and a held integrator while any brake command is above
+drive_yield_brake_cmd_nm) and is capped by the power limit P r / v; optional ABS (plant.abs,
+per scenario); a static-friction standstill state (braked, stopped car held exactly at rest).
 
 Integrator: semi-implicit (symplectic) Euler at dt = 1 ms, one force evaluation per step.
   Order per step: actuators -> wheel loads -> tyre slip states (the "positions" of the
@@ -38,6 +41,7 @@ import random
 
 from dbc.contract import VehicleState
 from dbc.limits import GRAVITY_MPS2, ROAD_WHEEL_ANGLE_MAX_RAD, ROAD_WHEEL_RATE_MAX_RADPS, WHEELS
+from plant.abs import Abs
 from plant.params import VehicleParams
 from plant.scenario import Scenario
 from plant.tyre import make_magic_formula
@@ -75,7 +79,7 @@ class VehicleSim:
     """The plant's vehicle: fixed-step simulation of a scenario. See the module docstring."""
 
     def __init__(self, params: VehicleParams, scenario: Scenario, dt_s: float = 0.001,
-                 seed: int | None = None, noise: bool = False):
+                 seed: int | None = None, noise: bool = False, abs_enabled: bool | None = None):
         if not 0.0 < dt_s <= 0.002 + 1e-12:
             raise ValueError(f"dt_s = {dt_s} s: the plant integrates at >= 500 Hz (0 < dt_s <= 0.002)")
         self.params = params
@@ -85,6 +89,8 @@ class VehicleSim:
         self._rng = random.Random(seed)
         self.truth_columns = TRUTH_COLUMNS
         self._tyre = make_magic_formula(params)
+        use_abs = scenario.abs_enabled if abs_enabled is None else bool(abs_enabled)
+        self.abs = Abs(params, self.dt_s) if use_abs else None
         p = params
         dt = self.dt_s
         g = GRAVITY_MPS2
@@ -162,6 +168,10 @@ class VehicleSim:
         self.drive_torque_nm = self._resist_torque_ff(v0)
         omega0 = v0 / p.wheel_radius_m
         self.wheel_speed_radps = [omega0] * 4
+        self._wheel_vcx = [v0] * 4          # wheel-centre speed along the wheel (ABS slip), last step
+        self.held = False                   # static friction at standstill (see step)
+        if self.abs is not None:
+            self.abs.reset()
         self.kappa = [0.0] * 4
         self.tan_alpha = [0.0] * 4
         self.brake_pressure_bar = [0.0] * 4
@@ -251,6 +261,9 @@ class VehicleSim:
         alphas = self._brk_alpha
         dpmaxs = self._brk_dpmax
         ndel = self._brk_delay_steps
+        abs_ctl = self.abs
+        if abs_ctl is not None:
+            abs_ctl.update(self.wheel_speed_radps, self._wheel_vcx)
         for i in range(4):
             g_i = gains[i]
             pc = cmd[i] / g_i
@@ -273,7 +286,10 @@ class VehicleSim:
                 dp = lim
             elif dp < -lim:
                 dp = -lim
-            pa += dp
+            if abs_ctl is not None:
+                pa = abs_ctl.limit(i, pa, pa + dp)
+            else:
+                pa += dp
             press[i] = pa
             tb[i] = g_i * pa
 
@@ -297,7 +313,14 @@ class VehicleSim:
         integ = self._speed_int
         u = ff + p.speed_kp_nm_per_mps * e + integ
         tmax = p.drive_torque_max_nm
-        if u >= tmax:
+        v_pow = vx if vx > 1.0 else 1.0
+        t_pow = p.drive_power_max_w * r_w / v_pow
+        if t_pow < tmax:
+            tmax = t_pow
+        yield_nm = p.drive_yield_brake_cmd_nm
+        if cmd[0] > yield_nm or cmd[1] > yield_nm or cmd[2] > yield_nm or cmd[3] > yield_nm:
+            u = 0.0                         # brake request wins; integrator held (anti-windup)
+        elif u >= tmax:
             u = tmax
             if e < 0.0:
                 integ += p.speed_ki_nm_per_m * e * dt
@@ -324,6 +347,12 @@ class VehicleSim:
         fz_l[2] = fzs[2] + dfx - dfyr
         fz_l[3] = fzs[3] + dfx + dfyr
 
+        # --- standstill: static friction holds a stopped car whose locked wheels' brakes can hold it
+        if self._holds_at_rest(vx, vy, r, tb, t_drive_w):
+            self._step_held(u)
+            return
+        self.held = False
+
         # --- wheels: slip relaxation, tyre forces, spin
         tyre = self._tyre
         lam_mux = self._lam_mux
@@ -331,6 +360,7 @@ class VehicleSim:
         lam_ky = self._lam_ky
         wxs = self._wx
         wys = self._wy
+        vcxs = self._wheel_vcx
         omegas = self.wheel_speed_radps
         kap = self.kappa
         tal = self.tan_alpha
@@ -355,6 +385,7 @@ class VehicleSim:
             else:
                 vcx = vxw
                 vcy = vyw
+            vcxs[i] = vcx
             va = vcx if vcx >= 0.0 else -vcx
             if va < vlow:
                 va = vlow
@@ -431,6 +462,37 @@ class VehicleSim:
         self.drive_torque_nm = u
         self.step_count += 1
         self.time_s = self.step_count * dt
+
+    # ----------------------------------------------------------------------------------------
+    def _holds_at_rest(self, vx: float, vy: float, r: float, tb, t_drive_w: float) -> bool:
+        """Static friction: entered below standstill_speed_mps with all four wheels locked, kept
+        while the brake torques (as a force at the tyres) exceed the drive and wind forces."""
+        p = self.params
+        if not self.held:
+            v_st = p.standstill_speed_mps
+            if vx * vx + vy * vy >= v_st * v_st or abs(r) * p.wheelbase_m >= v_st:
+                return False
+            om = self.wheel_speed_radps
+            if om[0] != 0.0 or om[1] != 0.0 or om[2] != 0.0 or om[3] != 0.0:
+                return False
+        f_hold = (tb[0] + tb[1] + tb[2] + tb[3]) / p.wheel_radius_m
+        f_push = 2.0 * abs(t_drive_w) / p.wheel_radius_m + abs(self.wind_fy_n)
+        return f_hold > f_push
+
+    def _step_held(self, drive_torque_nm: float) -> None:
+        """One step at rest: no motion, no slip (the tyres' static reaction is not a slip force)."""
+        self.held = True
+        self.vx_mps = self.vy_mps = self.yaw_rate_radps = 0.0
+        self.ax_mps2 = self.ay_mps2 = 0.0
+        for lst in (self.wheel_speed_radps, self.kappa, self.tan_alpha, self.fx_n, self.fy_n, self._wheel_vcx):
+            lst[:] = [0.0] * 4
+        a_lt = self._a_lt
+        self._axf -= self._axf * a_lt
+        self._ayf -= self._ayf * a_lt
+        self.drag_force_n = 0.0
+        self.drive_torque_nm = drive_torque_nm
+        self.step_count += 1
+        self.time_s = self.step_count * self.dt_s
 
     # ----------------------------------------------------------------------------------------
     def truth_values(self) -> list[float]:

@@ -62,6 +62,8 @@ DEFINITIONS = {
     "dtc_m": "lateral distance lead left-rear corner -> SV right-front corner when that corner reaches the lead's "
              "rear x; 0 on any footprint overlap (SV: width 1.8 m, CG-front 1.95 m, CG-rear 2.65 m, yaw-oriented)",
     "d_off_m": "y_ref - y at the last sample",
+    "wheel_lock_events": "per wheel (fl, fr, rl, rr): runs of slip 1 - omega r / vx > 0.5 lasting >= 50 ms at vx > 2 m/s "
+                         "(tools.kpi.wheel_lock; omega from VEH_WHEEL, r 0.31 m); control.wheel_lock has the times",
     "ay_max_mps2": "max |a_y| of VEH_STEER_ACC over the whole trace",
     "beta": "beta = atan(vy / vx); beta rate by central differences on simulation time",
     "period_ms_*": "ECU_STEER_CMD to ECU_STEER_CMD on frame timestamps after the warm-up; p99_dev = p99 |period - 35 ms|",
@@ -386,6 +388,7 @@ def state_arrays(decoded) -> dict | None:
                 "ay_mps2", "drive_torque_nm"):
         a[key] = np.array([getattr(v, key) for v in s], dtype=float)
     a["brake_torque_nm"] = np.array([v.brake_torque_nm for v in s], dtype=float).reshape(-1, 4)
+    a["wheel_speed_radps"] = np.array([v.wheel_speed_radps for v in s], dtype=float).reshape(-1, 4)
     a["yaw_rad"] = np.unwrap(a["yaw_rad"])
     return a
 
@@ -471,6 +474,7 @@ def control(decoded, info, truth, st) -> dict:
         "beta_max_deg": float(np.max(np.abs(beta))) * deg,
         "beta_rate_max_degps": float(np.max(np.abs(beta_rate))) * deg,
         "constraints": constraint_checks(st, decoded, beta, beta_rate),
+        "wheel_lock": kpi.wheel_lock(t, vx, st["wheel_speed_radps"]),
         "notes": notes,
         "_series": {"y_ref": y_ref, "psi_ref": psi_ref, "r_ref": r_ref, "beta": beta},
     }
@@ -534,6 +538,7 @@ def _clean(v):
 CONTROL_KEYS = ("dtc_m", "collision", "overshoot_pct", "settling_s", "rise_s", "y_rms_m", "y_nrmse_pct", "psi_rms_rad",
                 "psi_nrmse_pct", "r_rms_radps", "r_nrmse_pct", "d_off_m", "ay_max_mps2", "beta_max_deg",
                 "beta_rate_max_degps", "overshoot_vs_ref_pct")
+# wheel_lock_events: top-level count of kpi.wheel_lock events (slip > 0.5 for >= 50 ms above 2 m/s)
 
 
 def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s: float = WARMUP_S_DEFAULT) -> dict:
@@ -602,6 +607,7 @@ def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s
         ctrl = control(decoded, info, truth, st)
         for key in CONTROL_KEYS:
             result[key] = ctrl[key]
+        result["wheel_lock_events"] = ctrl["wheel_lock"]["total_events"]
         result["control"] = ctrl
         notes.extend(ctrl["notes"])
     friction = friction_use(st, info, truth)
@@ -707,7 +713,8 @@ def format_summary(r: dict) -> str:
     if r["scenario"] and r["control"]:
         c = r["control"]
         lines += [f"control (from the trigger at t = {_fmt(c.get('t_trigger_s'), '.2f')} s, simulation time):",
-                  f"  DTC {_fmt(r['dtc_m'])} m, collision {_fmt(r['collision'])}, D_off {_fmt(r['d_off_m'])} m",
+                  f"  DTC {_fmt(r['dtc_m'])} m, collision {_fmt(r['collision'])}, D_off {_fmt(r['d_off_m'])} m, "
+                  f"wheel locks {_fmt(r.get('wheel_lock_events'))} {c.get('wheel_lock', {}).get('events', '')}",
                   f"  M_p {_fmt(r['overshoot_pct'], '.2f')} %, T_s (2 %) {_fmt(r['settling_s'], '.2f')} s, "
                   f"T_r (10-90 %) {_fmt(r['rise_s'], '.2f')} s",
                   f"  RMS y {_fmt(r['y_rms_m'], '.4f')} m ({_fmt(r['y_nrmse_pct'], '.2f')} %), psi "

@@ -28,6 +28,13 @@ SV_WIDTH_M = 1.80          # Corolla E210 / Prius are 1.76-1.78 m wide without m
 SV_CG_TO_FRONT_M = 1.95    # l_f (1.05 m) + 0.9 m front overhang
 SV_CG_TO_REAR_M = 2.65     # 4.6 m overall length - 1.95 m
 
+# --- wheel lock (hil analyze): slip s = 1 - omega r / v_x beyond WHEEL_LOCK_SLIP for at least
+# WHEEL_LOCK_MIN_S, counted only above WHEEL_LOCK_MIN_SPEED_MPS (near standstill slip is undefined)
+WHEEL_RADIUS_M = 0.31      # the sedan's rolling radius (plant sedan.toml, ECU vehicle.toml)
+WHEEL_LOCK_SLIP = 0.5      # past the tyre's peak (kappa ~ 0.1-0.15) by far: the wheel is sliding
+WHEEL_LOCK_MIN_S = 0.05    # longer than an ABS cycle's momentary dip
+WHEEL_LOCK_MIN_SPEED_MPS = 2.0
+
 # --- step-response conventions (paper-notes §8.4 [ASSUMPTION]) ---------------------------------
 SETTLING_BAND = 0.02       # 2 % of the step amplitude
 RISE_LOW, RISE_HIGH = 0.10, 0.90
@@ -216,6 +223,37 @@ def distance_to_collision(x, y, yaw, lead_rear_x: float, lead_center_y: float, l
     elif out["collision"]:
         out["dtc_m"] = 0.0
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# wheel lock
+
+def wheel_lock(t, vx, wheel_speed, radius_m: float = WHEEL_RADIUS_M, slip_limit: float = WHEEL_LOCK_SLIP,
+               min_s: float = WHEEL_LOCK_MIN_S, min_speed_mps: float = WHEEL_LOCK_MIN_SPEED_MPS) -> dict:
+    """Wheel-lock events per wheel column of wheel_speed (n, 4) [rad/s]: runs of samples with slip
+    1 - omega r / vx > slip_limit at vx > min_speed lasting >= min_s. Returns events, the total
+    locked time [s] per wheel and the max slip seen (body vx stands in for the wheel's own speed:
+    the yaw-rate term is < 2 % of it in these manoeuvres)."""
+    t, vx = np.asarray(t, dtype=float), np.asarray(vx, dtype=float)
+    w = np.asarray(wheel_speed, dtype=float).reshape(t.size, -1)
+    moving = vx > min_speed_mps
+    with np.errstate(divide="ignore", invalid="ignore"):
+        slip = np.where(moving[:, None], 1.0 - w * radius_m / np.where(moving, vx, 1.0)[:, None], 0.0)
+    events, locked_s = [], []
+    for j in range(w.shape[1]):
+        on = np.concatenate([[False], slip[:, j] > slip_limit, [False]])
+        edges = np.flatnonzero(np.diff(on.astype(int)))
+        total = 0.0
+        n = 0
+        for a, b in zip(edges[::2], edges[1::2]):      # samples a .. b-1 are beyond the limit
+            dur = float(t[b - 1] - t[a]) + (float(t[1] - t[0]) if t.size > 1 else 0.0)
+            if dur >= min_s:
+                n += 1
+                total += dur
+        events.append(n)
+        locked_s.append(total)
+    return {"events": events, "locked_s": locked_s, "slip_max": [float(v) for v in slip.max(axis=0)] if t.size else [],
+            "total_events": int(sum(events))}
 
 
 # --------------------------------------------------------------------------------------------

@@ -101,6 +101,14 @@ class VehicleParams:
     drive_torque_max_nm: float
     speed_kp_nm_per_mps: float
     speed_ki_nm_per_m: float
+    drive_power_max_w: float
+    drive_yield_brake_cmd_nm: float
+    # ABS (plant option) and standstill
+    abs_cycle_s: float
+    abs_slip_release: float
+    abs_slip_reapply: float
+    abs_min_speed_mps: float
+    standstill_speed_mps: float
     # sensors
     noise_vx_mps: float
     noise_vy_mps: float
@@ -190,7 +198,7 @@ def load_vehicle_params(path: str | Path | None = None) -> VehicleParams:
                 "wheel_radius_m", "wheel_inertia_kgm2", "fz_nominal_n", "relaxation_length_lateral_m",
                 "relaxation_length_longitudinal_m", "low_speed_threshold_mps", "lag_front_s", "lag_rear_s",
                 "pressure_max_bar", "natural_frequency_hz", "damping_ratio", "mu_ref_x", "mu_ref_y",
-                "load_transfer_lag_s"):
+                "load_transfer_lag_s", "drive_power_max_w", "abs_cycle_s", "abs_slip_release"):
         if getattr(params, key) <= 0.0:
             raise ParamsError(f"{path}: {key} must be > 0, got {getattr(params, key)}")
     return params

@@ -167,3 +167,26 @@ def test_sideslip_and_rate():
     beta = kpi.sideslip(np.full_like(t, 25.0), vy)
     assert beta[-1] == pytest.approx(math.atan(0.5 / 25.0))
     assert np.allclose(kpi.rate(t, 2 * t), 2.0)
+
+
+def test_wheel_lock_counts_runs_beyond_the_slip_limit():
+    """Hand-made wheel speeds at vx 20 m/s, r 0.31 m: fl locked 0.10 s (one event), fr dips to
+    slip 0.6 for 0.03 s only (< 50 ms: none), rl rolls, rr locked twice for 0.2 s; below 2 m/s
+    a stopped wheel is no lock."""
+    from tools.kpi import wheel_lock
+    t = np.arange(0.0, 1.0, 0.001)
+    vx = np.full(t.size, 20.0)
+    vx[900:] = 1.0
+    roll = vx / 0.31
+    w = np.stack([roll] * 4, axis=1)
+    w[100:200, 0] = 0.0
+    w[300:330, 1] = 0.4 * roll[300:330]
+    w[400:600, 3] = 0.0
+    w[700:900, 3] = 0.1 * roll[700:900]
+    w[900:, :] = 0.0
+    out = wheel_lock(t, vx, w)
+    assert out["events"] == [1, 0, 0, 2]
+    assert out["locked_s"][0] == pytest.approx(0.1, abs=1e-9)
+    assert out["locked_s"][3] == pytest.approx(0.4, abs=1e-9)
+    assert out["total_events"] == 3
+    assert out["slip_max"][1] == pytest.approx(0.6)
