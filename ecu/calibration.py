@@ -1,21 +1,49 @@
 """The ECU's calibration and tuning, read from ecu/config/*.toml.
 
-Two files on purpose: vehicle.toml is what the ECU believes about the car (its own
-calibration, never the plant's parameter file), controller.toml is the NMPC tuning.
-Both shape the generated solver, so ecu.codegen hashes their bytes.
+Two kinds of file on purpose: the vehicle calibration is what the ECU believes about the car
+(its own, never the plant's parameter file), controller.toml is the NMPC tuning. Both shape the
+generated solver, so ecu.codegen hashes their bytes.
+
+Named vehicle calibrations (environment variable HIL_ECU_CALIBRATION, read once at import, so
+set it before starting the ECU or a campaign):
+  identified (default)  vehicle.toml: identified from the car by `hil identify`
+  paper                 vehicle_paper.toml: the assumed parameter set (axle stiffnesses
+                        120/140 kN/rad, friction limits at mu g), as before identification
+  a path to a .toml     any other calibration file of the same layout
 No CasADi here: the runtime imports this module.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
-VEHICLE_FILE = CONFIG_DIR / "vehicle.toml"
+CALIBRATIONS = {"identified": CONFIG_DIR / "vehicle.toml", "paper": CONFIG_DIR / "vehicle_paper.toml"}
+CALIBRATION_ENV = "HIL_ECU_CALIBRATION"
 CONTROLLER_FILE = CONFIG_DIR / "controller.toml"
+
+
+class CalibrationError(ValueError):
+    """An unknown calibration name or a missing file; the message says what to use instead."""
+
+
+def calibration_file(name: str | None = None) -> Path:
+    """The vehicle calibration file for `name` (default: $HIL_ECU_CALIBRATION or "identified")."""
+    name = name or os.environ.get(CALIBRATION_ENV) or "identified"
+    if name in CALIBRATIONS:
+        return CALIBRATIONS[name]
+    path = Path(name)
+    if path.suffix == ".toml" and path.is_file():
+        return path.resolve()
+    raise CalibrationError(f"{CALIBRATION_ENV}={name!r}: not a calibration name ({', '.join(CALIBRATIONS)}) "
+                           f"nor an existing .toml file; set one of those or unset it")
+
+
+VEHICLE_FILE = calibration_file()
 
 
 @dataclass(frozen=True)
@@ -41,6 +69,15 @@ class Vehicle:
     brake_lag_front_s: float
     brake_lag_rear_s: float
     ibd_epsilon_nm: float
+    friction_usable_lateral: float = 1.0       # peak a_y / (mu g) the car reaches (mu g: 1.0)
+    friction_usable_longitudinal: float = 1.0  # peak deceleration / (mu g)
+    name: str = ""
+
+    @property
+    def friction_scale(self) -> float:
+        """Factor on the announced mu in the ECU's friction constraints and Dugoff: the model's
+        friction circles are isotropic, so they take the smaller (binding) of the two fractions."""
+        return min(self.friction_usable_lateral, self.friction_usable_longitudinal)
 
     @property
     def wheelbase_m(self) -> float:
@@ -93,9 +130,12 @@ def load_vehicle(path: Path = VEHICLE_FILE) -> Vehicle:
         c_kappa_n=t["longitudinal_stiffness_n"], dugoff_e_r_spm=t["dugoff_e_r_spm"],
         brake_lag_front_s=b["lag_front_s"], brake_lag_rear_s=b["lag_rear_s"],
         ibd_epsilon_nm=b["ibd_epsilon_nm"],
+        friction_usable_lateral=float(d.get("friction", {}).get("usable_lateral", 1.0)),
+        friction_usable_longitudinal=float(d.get("friction", {}).get("usable_longitudinal", 1.0)),
+        name=str(d.get("name", Path(path).stem)),
     )
     for k, v in veh.__dict__.items():
-        if not math.isfinite(v):
+        if k != "name" and not math.isfinite(v):
             raise ValueError(f"{path}: {k} is not finite")
     return veh
 

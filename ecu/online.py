@@ -90,10 +90,11 @@ def online_data(controller: str, veh: Vehicle, vx_weight: float, m, xp=np):
                  xp.asarray(xlb), xp.asarray(xub))
     # p, in ecu.layout's order
     vx = xp.maximum(s.vx_mps, limits.SPEED_MIN_MPS)
+    mu = s.mu_nominal * veh.friction_scale       # the friction the identified car really reaches
     if controller == "lin-bicycle":
         c_alpha = xp.asarray(np.array((veh.c_alpha_front_npr,) * 2 + (veh.c_alpha_rear_npr,) * 2))
     else:
-        c_alpha = cornering_stiffness(veh, s.mu_nominal, vx, s.vy_mps, s.yaw_rate_radps, s.road_wheel_angle_rad,
+        c_alpha = cornering_stiffness(veh, mu, vx, s.vy_mps, s.yaw_rate_radps, s.road_wheel_angle_rad,
                                       s.wheel_speed_radps, s.ax_mps2, s.ay_mps2, bicycle=controller != "planar", xp=xp)
     xs = s.x_m + vx * L.TS * xp.asarray(np.arange(1, lay.N + 1, dtype=float))
     y, psi, r = lane_change_reference(xs, vx, s.ref_amplitude_m, s.ref_slope_per_m, s.ref_inflection_x_m, xp=xp)
@@ -110,7 +111,7 @@ def online_data(controller: str, veh: Vehicle, vx_weight: float, m, xp=np):
                                                 0.0), 0.0)
     else:
         in_window = 0.0 * vx
-    p = xp.concatenate([xp.atleast_1d(v) for v in (c_alpha, s.drive_torque_nm, s.mu_nominal, in_window,
+    p = xp.concatenate([xp.atleast_1d(v) for v in (c_alpha, s.drive_torque_nm, mu, in_window,
                                                    y, psi, r, vx_ref, pre * vx_weight_here)])
     return x0, p
 

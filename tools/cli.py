@@ -50,6 +50,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("-o", "--output", required=True, metavar="DIR")
 
+    p = sub.add_parser("identify", help="identify the ECU's vehicle model from the plant (proving-ground manoeuvres)")
+    p.add_argument("-o", "--output", default="out/identify", metavar="DIR")
+    p.add_argument("--install", action="store_true", help="also copy the calibration over ecu/config/vehicle.toml")
+
     p = sub.add_parser("vcan", help="bring up vcan0 or tell why not")
     p.add_argument("action", choices=("up", "status"))
     p.add_argument("--channel", default="vcan0")
@@ -93,6 +97,9 @@ def main(argv=None) -> int:
     if args.command == "campaign":
         from tools import campaign
         return campaign.main(args)
+    if args.command == "identify":
+        from tools import identify
+        return identify.main(args)
     if args.command == "vcan":
         from tools import vcan
         ok, message = (vcan.vcan_up if args.action == "up" else vcan.vcan_status)(args.channel)

@@ -58,7 +58,10 @@ def test_online_data_spot_values(controllers):
     assert np.all(p[L.P_VXW:L.P_VXW + L.N][inside] == ctrl._vx_weight)
     assert np.all(p[L.P_VXW:L.P_VXW + L.N][~inside] == 0.0)
     assert np.all(p[L.P_VXREF:L.P_VXREF + L.N][inside] < 25.0)
-    assert p[L.P_MU] == sc.mu_nominal
+    # the constraints' mu: the announced one times the calibration's usable-friction fraction
+    assert p[L.P_MU] == pytest.approx(sc.mu_nominal * ctrl.vehicle.friction_scale, rel=1e-12)
+    if ctrl.vehicle.name == "identified":                # the default: the car reaches < mu g
+        assert ctrl.vehicle.friction_scale < 1.0
     _, p_bike = controllers["lin-bicycle"].online_data_numpy(state(vx=25.0, x=20.0), sc)
     np.testing.assert_array_equal(p_bike[L.P_CALPHA:L.P_CALPHA + 4], [ctrl.vehicle.c_alpha_front_npr] * 2
                                   + [ctrl.vehicle.c_alpha_rear_npr] * 2)
