@@ -16,16 +16,30 @@ PAPER_RUNS = (
     + [f"set4_c2_{c:02d}" for c in (50, 40, 30, 20, 10, 5)]
     + ["prebrake"]
 )
+SET6_RUNS = [f"set6_v{v:03d}_mu{m:02d}_c2_{c:02d}" for v in (80, 100) for m in (5, 7, 9) for c in (6, 8, 10)]
 K_NOMINAL = logistic_slope_for_c2(5.0, 25.0, 3.5)
 
 
-def test_list_has_24_paper_runs_and_nominal():
+def test_list_has_24_paper_runs_nominal_and_the_18_limit_runs():
     names = list_scenarios()
-    assert sorted(PAPER_RUNS + ["nominal"]) == names
-    assert len(names) == 25
+    assert sorted(PAPER_RUNS + ["nominal"] + SET6_RUNS) == names
+    assert len(names) == 25 + 18
 
 
-@pytest.mark.parametrize("name", PAPER_RUNS + ["nominal"])
+def test_set6_values_and_scaled_geometry():
+    """Set 6: the file name's speed, mu and C2; k from C2 and the gap scaled by k_nom / k (Set 4's rule)."""
+    for name in SET6_RUNS:
+        sc = load_scenario(name)
+        v, m, c = int(name[6:9]), int(name[12:14]), int(name[-2:])
+        assert sc.set_id == 6 and sc.ref_slope_mode == "from_c2"
+        assert sc.speed_set_mps == pytest.approx(v / 3.6) and sc.mu == pytest.approx(m / 10) and sc.c2_mps2 == c
+        k = logistic_slope_for_c2(c, 25.0, 3.5)
+        assert sc.ref_slope_per_m == pytest.approx(k)
+        assert sc.trigger_gap_m == pytest.approx(30.0 * K_NOMINAL / k)
+    assert len({load_scenario(n).scenario_id for n in SET6_RUNS}) == 18
+
+
+@pytest.mark.parametrize("name", PAPER_RUNS + ["nominal"] + SET6_RUNS)
 def test_every_file_loads_and_has_consistent_bus_geometry(name, params):
     sc = load_scenario(name)
     info = sc.bus_info(params)
@@ -34,8 +48,8 @@ def test_every_file_loads_and_has_consistent_bus_geometry(name, params):
     front_bumper_at_trigger = info.trigger_x_m + params.lf_m + params.front_overhang_m
     gap = info.lead_rear_x_m - front_bumper_at_trigger
     ratio = K_NOMINAL / info.ref_slope_per_m
-    if sc.set_id == 4:
-        # Set 4: k from C2, gap and x_c stretched by k_nom/k (paths are scaled copies)
+    if sc.set_id in (4, 6):
+        # Sets 4 and 6: k from C2, gap and x_c stretched by k_nom/k (paths are scaled copies)
         assert info.ref_slope_per_m == pytest.approx(logistic_slope_for_c2(info.c2_mps2, 25.0, 3.5))
         assert gap == pytest.approx(30.0 * ratio, abs=1e-9)
         assert info.ref_inflection_x_m - info.trigger_x_m == pytest.approx(26.0 * ratio, abs=1e-9)
