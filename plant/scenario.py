@@ -34,6 +34,7 @@ NOMINAL_C2 = 5.0                 # paper Table 7: C2 = 5 is the nominal case
 NOMINAL_REF_SPEED_MPS = 25.0     # 90 km/h, the nominal speed at which C2 is read as peak a_y
 SET_PREBRAKE = 5
 SET_LIMIT = 6                    # Set 6: aggressive references beyond the paper (C2 6-10, 80/100 km/h, mu 0.5-0.9)
+SET_PAPER_FIT = 7                # paper-fit family: the paper's sets with the geometry fitted to its nominal figures
 
 
 class ScenarioError(ValueError):
@@ -129,7 +130,7 @@ _NUMERIC_KEYS = {
     "prebrake_decel_mps2": (0.0, 10.0, True),
     "prebrake_duration_s": (0.0, 30.0, True),
 }
-_INT_KEYS = {"scenario_id": (0, 255), "set": (0, SET_LIMIT)}
+_INT_KEYS = {"scenario_id": (0, 255), "set": (0, SET_PAPER_FIT)}
 _STR_KEYS = {"ref_slope": ("nominal", "from_c2")}
 _OPTIONAL = {"description", "abs"}        # abs: optional, default false (the paper's brakes have no ABS)
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-SETS = {"1": 1, "2": 2, "3": 3, "4": 4, "prebrake": 5, "6": 6}
+SETS = {"1": 1, "2": 2, "3": 3, "4": 4, "prebrake": 5, "6": 6, "paper-fit": 7}
 
 
 def scenarios_for(set_arg: str) -> list[str]:
@@ -20,7 +20,7 @@ def scenarios_for(set_arg: str) -> list[str]:
     elif set_arg in SETS:
         wanted = {SETS[set_arg]}
     else:
-        raise ValueError(f"unknown set {set_arg!r}; use 1, 2, 3, 4, prebrake, 6 or all")
+        raise ValueError(f"unknown set {set_arg!r}; use 1, 2, 3, 4, prebrake, 6, paper-fit or all")
     return [name for name in list_scenarios() if load_scenario(name).set_id in wanted]
 
 

@@ -43,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--warmup", type=float, default=0.0, metavar="S", help="leave the first S seconds out of the ECU timing statistics")
 
     p = sub.add_parser("campaign", help="run scenario sets x controllers; report.md + results.json")
-    p.add_argument("--set", default="all", help="1 | 2 | 3 | 4 | prebrake | 6 | all")
+    p.add_argument("--set", default="all", help="1 | 2 | 3 | 4 | prebrake | 6 | paper-fit | all")
     p.add_argument("--scenarios", default=None, help="comma-separated scenario names or .toml files instead of --set")
     p.add_argument("--controllers", default="planar,nl-bicycle,lin-bicycle")
     p.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"))

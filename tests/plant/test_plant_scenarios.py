@@ -17,13 +17,17 @@ PAPER_RUNS = (
     + ["prebrake"]
 )
 SET6_RUNS = [f"set6_v{v:03d}_mu{m:02d}_c2_{c:02d}" for v in (80, 100) for m in (5, 7, 9) for c in (6, 8, 10)]
+PAPERFIT_RUNS = (["paperfit_nominal"] + [f"paperfit_s1_v{v:03d}" for v in (75, 80, 85, 90, 95, 100)]
+                 + [f"paperfit_s2_mu{m:02d}" for m in (5, 6, 7, 8, 9, 10)]
+                 + [f"paperfit_s3_w{w:02d}" for w in (0, 10, 30, 50, 70)]
+                 + [f"paperfit_s4_c2_{c:02d}" for c in (50, 40, 30, 20, 10, 5)])
 K_NOMINAL = logistic_slope_for_c2(5.0, 25.0, 3.5)
 
 
-def test_list_has_24_paper_runs_nominal_and_the_18_limit_runs():
+def test_list_has_24_paper_runs_nominal_the_18_limit_runs_and_the_paper_fit_family():
     names = list_scenarios()
-    assert sorted(PAPER_RUNS + ["nominal"] + SET6_RUNS) == names
-    assert len(names) == 25 + 18
+    assert sorted(PAPER_RUNS + ["nominal"] + SET6_RUNS + PAPERFIT_RUNS) == names
+    assert len(names) == 25 + 18 + 24
 
 
 def test_set6_values_and_scaled_geometry():
@@ -39,7 +43,7 @@ def test_set6_values_and_scaled_geometry():
     assert len({load_scenario(n).scenario_id for n in SET6_RUNS}) == 18
 
 
-@pytest.mark.parametrize("name", PAPER_RUNS + ["nominal"] + SET6_RUNS)
+@pytest.mark.parametrize("name", PAPER_RUNS + ["nominal"] + SET6_RUNS + PAPERFIT_RUNS)
 def test_every_file_loads_and_has_consistent_bus_geometry(name, params):
     sc = load_scenario(name)
     info = sc.bus_info(params)
@@ -48,7 +52,11 @@ def test_every_file_loads_and_has_consistent_bus_geometry(name, params):
     front_bumper_at_trigger = info.trigger_x_m + params.lf_m + params.front_overhang_m
     gap = info.lead_rear_x_m - front_bumper_at_trigger
     ratio = K_NOMINAL / info.ref_slope_per_m
-    if sc.set_id in (4, 6):
+    if sc.set_id == 7:
+        # paper-fit: k from the scaled C2; the gap is 30 m at the fitted nominal k and scales like Set 4
+        k_fit_nominal = logistic_slope_for_c2(load_scenario("paperfit_nominal").c2_mps2, 25.0, 3.5)
+        assert gap * info.ref_slope_per_m == pytest.approx(30.0 * k_fit_nominal, rel=1e-5)   # file rounded to 1e-4 m
+    elif sc.set_id in (4, 6):
         # Sets 4 and 6: k from C2, gap and x_c stretched by k_nom/k (paths are scaled copies)
         assert info.ref_slope_per_m == pytest.approx(logistic_slope_for_c2(info.c2_mps2, 25.0, 3.5))
         assert gap == pytest.approx(30.0 * ratio, abs=1e-9)
@@ -68,7 +76,8 @@ def test_scenario_ids_unique_and_sets_match_names():
     ids = [i.scenario_id for i in infos.values()]
     assert len(set(ids)) == len(ids) and all(0 <= i <= 255 for i in ids)
     for name, info in infos.items():
-        expected = 0 if name == "nominal" else 5 if name == "prebrake" else int(name[3])
+        expected = (0 if name == "nominal" else 5 if name == "prebrake" else 7 if name.startswith("paperfit_")
+                    else int(name[3]))
         assert info.set_id == expected, name
 
 
