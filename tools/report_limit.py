@@ -28,7 +28,7 @@ def limit_set_table(runs) -> tuple[list[dict], dict]:
     """Rows per Set 6 scenario ({scenario, speed_kph, mu, c2, per controller run}) and the goal check."""
     by: dict = {}
     for r in runs:
-        if r.get("ok") and r.get("set") == SET_LIMIT:
+        if r.get("ok") and str(r.get("set")) == str(SET_LIMIT):
             by.setdefault(r["scenario"], {})[r["controller"]] = r
     rows, best, missed_col, missed_mp, incomplete = [], [], [], [], []
     for name in sorted(by):

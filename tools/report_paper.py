@@ -17,7 +17,7 @@ REL_TOL = 0.25
 def _by(runs):
     out = {}
     for r in runs:
-        if r.get("ok") and r.get("set") == SET_PAPER_FIT:
+        if r.get("ok") and str(r.get("set")) == str(SET_PAPER_FIT):
             out.setdefault(r["scenario"], {})[r["controller"]] = r
     return out
 
