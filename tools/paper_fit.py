@@ -164,13 +164,13 @@ def rms_normalisations(trace_path) -> dict:
     sig = {"y": (st["y_m"][w], y_ref[w]), "psi": (st["yaw_rad"][w], psi_ref[w]), "r": (st["yaw_rate_radps"][w], r_ref[w])}
     deg = 180.0 / np.pi
     cands = {
-        "RMS / max|ref| (ours)": lambda e, x, ref: np.sqrt(np.mean(e ** 2)) / np.max(np.abs(ref)),
+        "RMS / max abs(ref) (ours)": lambda e, x, ref: np.sqrt(np.mean(e ** 2)) / np.max(np.abs(ref)),
         "RMS / RMS(ref)": lambda e, x, ref: np.sqrt(np.mean(e ** 2)) / np.sqrt(np.mean(ref ** 2)),
-        "RMS / |mean(ref)|": lambda e, x, ref: np.sqrt(np.mean(e ** 2)) / abs(np.mean(ref)),
-        "||e|| / ||ref - mean(ref)|| (goodnessOfFit NRMSE)": lambda e, x, ref: np.linalg.norm(e) / np.linalg.norm(ref - np.mean(ref)),
+        "RMS / abs(mean(ref))": lambda e, x, ref: np.sqrt(np.mean(e ** 2)) / abs(np.mean(ref)),
+        "norm(e) / norm(ref - mean(ref)) (MATLAB goodnessOfFit NRMSE)": lambda e, x, ref: np.linalg.norm(e) / np.linalg.norm(ref - np.mean(ref)),
         "RMS / (max - min)(ref)": lambda e, x, ref: np.sqrt(np.mean(e ** 2)) / np.ptp(ref),
-        "RMS in deg / max|ref| in rad (unit slip)": lambda e, x, ref: np.sqrt(np.mean((e * deg) ** 2)) / np.max(np.abs(ref)),
-        "RMS / max|signal|": lambda e, x, ref: np.sqrt(np.mean(e ** 2)) / np.max(np.abs(x)),
+        "RMS in deg / max abs(ref) in rad (unit slip)": lambda e, x, ref: np.sqrt(np.mean((e * deg) ** 2)) / np.max(np.abs(ref)),
+        "RMS / max abs(signal)": lambda e, x, ref: np.sqrt(np.mean(e ** 2)) / np.max(np.abs(x)),
     }
     out = {}
     for name, f in cands.items():

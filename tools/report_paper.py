@@ -112,6 +112,31 @@ def paper_fit_section(runs, out_dir=None, fit_note: str = "") -> list[str]:
         h = "n/a" if r["holds"] is None else ("holds" if r["holds"] else "does not hold")
         lines.append(f"| {r['claim']} | {r['paper']} | {r['ours']} | {h} |")
     lines.append("")
+    lines += _normalisation_lines(runs)
+    return lines
+
+
+def _normalisation_lines(runs) -> list[str]:
+    """Candidate normalisations of the y / psi / r RMS on the paper-fit nominal NMPC run's trace."""
+    from pathlib import Path
+
+    from tools.paper_fit import PAPER_RMS_PCT, rms_normalisations
+    nom = _by(runs).get("paperfit_nominal", {}).get("planar") or {}
+    trace = nom.get("trace")
+    if not trace or not Path(trace).is_file():
+        return []
+    cands = rms_normalisations(trace)
+    t6, t7 = PAPER_RMS_PCT["table6"], PAPER_RMS_PCT["table7"]
+    lines = ["### RMS normalisation of psi and psi-dot", "",
+             f"The paper's nominal y / psi / psi-dot RMS: {t6[0]} / {t6[1]} / {t6[2]} % (Table 6) and "
+             f"{t7[0]} / {t7[1]} / {t7[2]} % (Table 7). Ours on the paper-fit nominal NMPC run, trigger to end:", "",
+             "| normalisation | y [%] | psi [%] | psi-dot [%] |", "|---|---|---|---|"]
+    lines += [f"| {k} | {v[0]:.2f} | {v[1]:.2f} | {v[2]:.2f} |" for k, v in cands.items()]
+    hit = [k for k, v in cands.items()
+           if all(0.75 * min(a, b) <= x <= 1.25 * max(a, b) for x, a, b in zip(v, t6, t7))]
+    lines += ["", ("Reproduces the paper's three figures (within 25 %): " + ", ".join(hit)) if hit else
+              "None of these reproduces all three of the paper's figures at once (within 25 %): no single "
+              "normalisation found; the paper's is unknown.", ""]
     return lines
 
 
