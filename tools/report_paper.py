@@ -112,8 +112,39 @@ def paper_fit_section(runs, out_dir=None, fit_note: str = "") -> list[str]:
         h = "n/a" if r["holds"] is None else ("holds" if r["holds"] else "does not hold")
         lines.append(f"| {r['claim']} | {r['paper']} | {r['ours']} | {h} |")
     lines.append("")
+    if out_dir is not None:
+        png = _plot(runs, out_dir)
+        if png is not None:
+            lines += [f"![paper-fit]({png.name})", ""]
     lines += _normalisation_lines(runs)
     return lines
+
+
+def _plot(runs, out_dir):
+    """Table 6 DTC over wind and Table 7 a_y,max over C2: the paper's NMPC against ours."""
+    from pathlib import Path
+
+    from tools.plots import _save, plt
+    by = _by(runs)
+    winds = [(w, by.get(f"paperfit_s3_w{w:02d}", {}).get("planar")) for w in paper.SET3_WINDS_KMH]
+    c2s = [(c, by.get(f"paperfit_s4_c2_{int(round(c * 10)):02d}", {}).get("planar")) for c in paper.SET4_C2]
+    if not all(r for _, r in winds + c2s):
+        return None
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
+    a1.plot(paper.SET3_WINDS_KMH, [row[7] for row in paper.TABLE6], "ko--", label="paper NMPC")
+    a1.plot(paper.SET3_WINDS_KMH, [_dtc(r) for _, r in winds], "C0o-", label="ours (paper-fit)")
+    a1.set_xlabel("cross-wind [km/h]")
+    a1.set_ylabel("DTC [m]")
+    a1.set_title("Table 6: DTC over wind")
+    a2.plot(paper.SET4_C2, [row[7] for row in paper.TABLE7], "ko--", label="paper NMPC")
+    a2.plot(paper.SET4_C2, [r["ay_max_mps2"] for _, r in c2s], "C0o-", label="ours (paper-fit)")
+    a2.set_xlabel("paper C2")
+    a2.set_ylabel("a_y,max [m/s^2]")
+    a2.set_title("Table 7: a_y,max over C2")
+    for a in (a1, a2):
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    return _save(fig, Path(out_dir) / "paper_fit.png")
 
 
 def _normalisation_lines(runs) -> list[str]:
