@@ -43,7 +43,18 @@ def calibration_file(name: str | None = None) -> Path:
                            f"nor an existing .toml file; set one of those or unset it")
 
 
-VEHICLE_FILE = calibration_file()
+try:
+    VEHICLE_FILE = calibration_file()
+    CALIBRATION_PROBLEM: str | None = None
+except CalibrationError as _exc:         # reported by load_vehicle and the CLIs, not as an import traceback
+    VEHICLE_FILE = CALIBRATIONS["identified"]
+    CALIBRATION_PROBLEM = str(_exc)
+
+
+def check_calibration() -> None:
+    """Raise CalibrationError if HIL_ECU_CALIBRATION names no calibration (the CLIs call it first)."""
+    if CALIBRATION_PROBLEM:
+        raise CalibrationError(CALIBRATION_PROBLEM)
 
 
 @dataclass(frozen=True)
@@ -111,7 +122,10 @@ class Tuning:
     build: dict
 
 
-def load_vehicle(path: Path = VEHICLE_FILE) -> Vehicle:
+def load_vehicle(path: Path | None = None) -> Vehicle:
+    if path is None:
+        check_calibration()
+        path = VEHICLE_FILE
     d = tomllib.loads(Path(path).read_text())
     m, g, t, b = d["mass"], d["geometry"], d["tyre"], d["brake"]
     veh = Vehicle(

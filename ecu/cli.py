@@ -58,6 +58,16 @@ def build_parser():
 
 
 def main(argv=None) -> int:
+    from ecu.calibration import CalibrationError, check_calibration
+    try:
+        check_calibration()
+        return _main(argv)
+    except CalibrationError as exc:      # a bad HIL_ECU_CALIBRATION: one line, usage error
+        print(f"ecu: {exc}", file=sys.stderr)
+        return 2
+
+
+def _main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command == "run":

@@ -76,3 +76,14 @@ def test_identify_on_the_plant_meets_the_yaw_gain_and_friction_bounds():
     assert 0.8 < res["friction_usable_lateral"] <= 1.05
     assert 0.8 < res["friction_usable_longitudinal"] <= 1.05
     assert set(res["bicycle"]["per_run"]) == {f"{k}_{s:.0f}" for k in ("step", "sweep") for s in identify.SPEEDS_KPH}
+
+
+def test_bad_calibration_name_is_a_one_line_usage_error(tmp_path):
+    import os
+    import subprocess
+    import sys
+    env = dict(os.environ, HIL_ECU_CALIBRATION="nonsense")
+    proc = subprocess.run([sys.executable, "-m", "tools.cli", "campaign", "--scenarios", "nominal", "-o", str(tmp_path)],
+                          env=env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "HIL_ECU_CALIBRATION='nonsense'" in proc.stderr
