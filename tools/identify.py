@@ -9,7 +9,8 @@ are measured statically and stay as in the calibration.
 Manoeuvres (ISO 7401 step steer / frequency response, ISO 4138 slow ramp steer, straight braking):
   - step steer 0.5 deg road-wheel angle (a_y ~ 1 m/s^2: linear range) at each speed;
   - sine sweep 0.2-3 Hz, 0.3 deg, at each speed;
-  - ramp steer 0.6 deg/s to the limit at 90 km/h on mu 0.5 / 0.7 / 0.9: usable lateral friction;
+  - ramp steer 0.6 deg/s to the limit at 90 km/h on mu 0.5 / 0.7 / 0.9: usable lateral friction
+    (the calibration's value); at 60 and 120 km/h on mu 0.9 for its speed dependence (reported);
   - straight braking: a light step (brake lags, longitudinal slip stiffness) and a slow ramp to
     the limit on mu 0.5 / 0.7 / 0.9: usable longitudinal friction.
 
@@ -90,6 +91,10 @@ def collect(params, mu_linear: float = 0.9, progress: bool = True) -> dict:
             tau = t - 1.0
             return SWEEP_RAD * math.sin(2 * math.pi * (f0 * tau + 0.5 * rate * tau * tau)) if 0.0 <= tau <= SWEEP_S else 0.0
         jobs.append((f"sweep_{kph:.0f}", v, mu_linear, SWEEP_S + 2.0, sweep, None, None))
+    for kph in SPEEDS_KPH:                         # the speed dependence, at the highest mu
+        if kph != RAMP_SPEED_KPH:
+            jobs.append((f"ramp_v{kph:.0f}_mu{FRICTION_MUS[-1]:.1f}", kph / 3.6, FRICTION_MUS[-1], 22.0,
+                         lambda t: RAMP_RADPS * max(0.0, t - 1.0), None, None))
     for mu in FRICTION_MUS:
         v = RAMP_SPEED_KPH / 3.6
         jobs.append((f"ramp_mu{mu:.1f}", v, mu, 22.0, lambda t: RAMP_RADPS * max(0.0, t - 1.0), None, None))
@@ -208,13 +213,18 @@ def fit_slip_stiffness(log, veh, t_from: float = 1.3) -> dict:
 def usable_friction(logs: dict) -> dict:
     """Peak |a_y| in the ramp steers and peak deceleration in the braking ramps, over mu g
     (0.1 s moving average: the peak of a quasi-static manoeuvre, not a spike)."""
-    out = {"lateral": {}, "longitudinal": {}}
+    out = {"lateral": {}, "longitudinal": {}, "lateral_by_speed": {}}
     k = max(1, int(round(0.1 / SAMPLE_S)))
     box = np.ones(k) / k
     for name, log in logs.items():
         mu_g = log["mu"] * GRAVITY_MPS2
         if name.startswith("ramp_"):
-            out["lateral"][log["mu"]] = float(np.max(np.abs(np.convolve(log["ay"], box, "valid")))) / mu_g
+            val = float(np.max(np.abs(np.convolve(log["ay"], box, "valid")))) / mu_g
+            kph = round(float(log["vx"][0]) * 3.6)
+            if name.startswith("ramp_mu"):               # the calibration's: 90 km/h, every mu
+                out["lateral"][log["mu"]] = val
+            if log["mu"] == FRICTION_MUS[-1]:
+                out["lateral_by_speed"][kph] = val
         elif name.startswith("brake_ramp_"):
             out["longitudinal"][log["mu"]] = float(np.max(-np.convolve(log["ax"], box, "valid"))) / mu_g
     return out

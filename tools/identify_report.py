@@ -129,6 +129,9 @@ def write_report(res: dict, out: Path) -> Path:
              + ", ".join(f"{k}: {v:.3f}" for k, v in sorted(r["friction"]["lateral"].items())) + " | 1.0 |",
              f"| usable longitudinal friction [mu g] | {r['friction_usable_longitudinal']:.3f} | per mu: "
              + ", ".join(f"{k}: {v:.3f}" for k, v in sorted(r["friction"]["longitudinal"].items())) + " | 1.0 |",
+             "| usable lateral friction over speed, mu 0.9 [mu g] | " + ", ".join(
+                 f"{k} km/h: {v:.3f}" for k, v in sorted(r["friction"]["lateral_by_speed"].items()))
+             + " | calibration uses the 90 km/h ramps | - |",
              "", f"Fit residual (RMS of the normalised residuals, yaw rate and a_y): {b['residual_rms']:.3f}. "
              "The 1-sigma errors come from the Jacobian; the data are noise-free, so the residual (model "
              "structure: the car's tyre lag and load transfer the bicycle lacks) is the honest error:", "",
