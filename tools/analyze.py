@@ -125,6 +125,7 @@ def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s
         ctrl = control(decoded, info, truth, st)
         for key in CONTROL_KEYS:
             result[key] = ctrl[key]
+        result["wheel_lock_events"] = ctrl["wheel_lock"]["total_events"]   # slip > 0.5 for >= 50 ms above 2 m/s
         result["control"] = ctrl
         notes.extend(ctrl["notes"])
     friction = friction_use(st, info, truth)

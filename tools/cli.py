@@ -4,8 +4,8 @@ import argparse
 import sys
 
 from dbc.cli_policy import add_debug_argument, run
-from tools.commands import (analyze, bench, bus_check, campaign, dbc_report, demo, monitor, record, solver_bench,
-                            timing_bench, vcan)
+from tools.commands import (analyze, bench, bus_check, campaign, dbc_report, demo, identify, monitor, record,
+                            solver_bench, timing_bench, vcan)
 
 DESCRIPTION = """User tools of the HIL NMPC prototype.
 
@@ -13,6 +13,7 @@ DESCRIPTION = """User tools of the HIL NMPC prototype.
   record        write every frame of a bus to a candump -L log (or .asc/.blf by extension)
   analyze       timing and control KPIs (and plots) from a trace and the DBC
   campaign      run the paper's scenario sets for several controllers; report beside the paper
+  identify      identify the ECU's vehicle model from the plant (step steer, sweeps, ramps, braking)
   monitor       live terminal view of the ECU's mode, counters, solve time, latency, tracking, bus load
   vcan          bring vcan0 up (`hil vcan up`) or say why it cannot (`hil vcan status`)
   bus-check     two processes exchange protected frames; round trip, losses, rejections
@@ -24,7 +25,7 @@ DESCRIPTION = """User tools of the HIL NMPC prototype.
 Bus specs (--bus): socketcan:vcan0 | loopback[:PORT] | auto | interface=NAME,channel=CH[,bitrate=N]
 """
 
-COMMANDS = (demo, record, analyze, campaign, monitor, vcan, bus_check, dbc_report, timing_bench, solver_bench, bench)
+COMMANDS = (demo, record, analyze, campaign, identify, monitor, vcan, bus_check, dbc_report, timing_bench, solver_bench, bench)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -40,10 +41,21 @@ def domain_errors() -> tuple:
     """The errors a user fixes (one line, status 2); imported late, as the commands are."""
     from dbc.bus import BusSpecError
     from dbc.codec import ContractError
+    from ecu.calibration import CalibrationError
     from plant.params import ParamsError
     from plant.scenario import ScenarioError
     from tools.analyze import AnalyzeError
-    return (BusSpecError, ContractError, ScenarioError, ParamsError, AnalyzeError, OSError)
+    return (BusSpecError, ContractError, CalibrationError, ScenarioError, ParamsError, AnalyzeError, OSError)
+
+
+def _checked(func):
+    """The ECU calibration (HIL_ECU_CALIBRATION) is checked before any command runs, so a bad
+    name is one line and status 2 rather than an import error deep in a command."""
+    def call(args):
+        from ecu.calibration import check_calibration
+        check_calibration()
+        return func(args)
+    return call
 
 
 def main(argv=None) -> int:
@@ -52,6 +64,7 @@ def main(argv=None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    args.func = _checked(args.func)
     return run(f"hil {args.command}", args, domain_errors())
 
 

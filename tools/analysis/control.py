@@ -92,6 +92,7 @@ def control(decoded, info, truth, st) -> dict:
         "beta_max_deg": float(np.max(np.abs(beta))) * deg,
         "beta_rate_max_degps": float(np.max(np.abs(beta_rate))) * deg,
         "constraints": constraint_checks(st, decoded, beta, beta_rate),
+        "wheel_lock": kpi.wheel_lock(t, vx, st["wheel_speed_radps"]),
         "notes": notes,
         "_series": {"y_ref": y_ref, "psi_ref": psi_ref, "r_ref": r_ref, "beta": beta,
                     # the DTC instant for the path plot: the pass, or the first contact of a collision

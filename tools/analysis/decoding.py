@@ -101,6 +101,7 @@ def state_arrays(decoded) -> dict | None:
                 "ay_mps2", "drive_torque_nm"):
         a[key] = np.array([getattr(v, key) for v in s], dtype=float)
     a["brake_torque_nm"] = np.array([v.brake_torque_nm for v in s], dtype=float).reshape(-1, 4)
+    a["wheel_speed_radps"] = np.array([v.wheel_speed_radps for v in s], dtype=float).reshape(-1, 4)
     a["yaw_rad"] = np.unwrap(a["yaw_rad"])
     return a
 

@@ -14,6 +14,8 @@ DEFINITIONS = {
     "dtc_m": "lateral distance lead left-rear corner -> SV right-front corner when that corner reaches the lead's "
              "rear x; 0 on any footprint overlap (SV: width 1.8 m, CG-front 1.95 m, CG-rear 2.65 m, yaw-oriented)",
     "d_off_m": "y_ref - y at the last sample",
+    "wheel_lock_events": "per wheel (fl, fr, rl, rr): runs of slip 1 - omega r / vx > 0.5 lasting >= 50 ms at vx > 2 m/s "
+                         "(tools.kpi.wheel_lock; omega from VEH_WHEEL, r 0.31 m); control.wheel_lock has the times",
     "ay_max_mps2": "max |a_y| of VEH_STEER_ACC over the whole trace",
     "beta": "beta = atan(vy / vx); beta rate by central differences on simulation time",
     "period_ms_*": "ECU_STEER_CMD to ECU_STEER_CMD on frame timestamps after the warm-up; p99_dev = p99 |period - 35 ms|",

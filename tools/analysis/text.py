@@ -45,7 +45,8 @@ def format_summary(r: dict) -> str:
     if r["scenario"] and r["control"]:
         c = r["control"]
         lines += [f"control (from the trigger at t = {fmt(c.get('t_trigger_s'), '.2f')} s, simulation time):",
-                  f"  DTC {fmt(r['dtc_m'])} m, collision {fmt(r['collision'])}, D_off {fmt(r['d_off_m'])} m",
+                  f"  DTC {fmt(r['dtc_m'])} m, collision {fmt(r['collision'])}, D_off {fmt(r['d_off_m'])} m, "
+                  f"wheel locks {fmt(r.get('wheel_lock_events'))} {c.get('wheel_lock', {}).get('events', '')}",
                   f"  M_p {fmt(r['overshoot_pct'], '.2f')} %, T_s (2 %) {fmt(r['settling_s'], '.2f')} s, "
                   f"T_r (10-90 %) {fmt(r['rise_s'], '.2f')} s",
                   f"  RMS y {fmt(r['y_rms_m'], '.4f')} m ({fmt(r['y_nrmse_pct'], '.2f')} %), psi "
