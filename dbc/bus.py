@@ -6,6 +6,11 @@
     virtual[:CHANNEL]        in-process python-can virtual bus (unit tests only)
     interface=pcan,channel=PCAN_USBBUS1,bitrate=500000
                              any python-can configuration as key=value pairs
+
+A bus that fails under a running process (a receive that raises, the server gone) is
+handled by ResilientBus: it says so once on stderr, reconnects with backoff where the spec
+can be reopened, and gives up after BUS_GIVE_UP_S, which the process turns into FAULT (ECU)
+or the safe state (plant), a summary and a non-zero exit.
 """
 
 import errno
@@ -13,6 +18,7 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 
 import can
@@ -20,6 +26,9 @@ import can
 from dbc import loopback
 
 BITRATE = 500_000
+HANDSHAKE_TIMEOUT_S = 1.5        # a port held by something that is not a loopback server: error within 2 s
+BUS_GIVE_UP_S = 5.0              # a failed bus is reopened with backoff for this long, then the process gives up
+RECONNECT_BACKOFF_S = (0.05, 0.1, 0.2, 0.5, 1.0)   # waits between reopen attempts (the last one repeats)
 
 
 class BusSpecError(ValueError):
@@ -91,6 +100,8 @@ def parse(spec: str) -> dict:
             port = int(arg) if arg else loopback.DEFAULT_PORT
         except ValueError:
             raise BusSpecError(f"bad loopback port {arg!r} in bus spec {spec!r}; use loopback or loopback:54701") from None
+        if not 1 <= port <= 65535:
+            raise BusSpecError(f"loopback port {port} in bus spec {spec!r} is outside 1-65535; use e.g. loopback:54701")
         return {"interface": "remote", "channel": f"ws://{loopback.HOST}:{port}/", "_port": port}
     if kind == "virtual":
         return {"interface": "virtual", "channel": arg or "hil", "receive_own_messages": False}
@@ -118,7 +129,139 @@ def open_bus(spec: str = "auto") -> can.BusABC:
             raise BusSpecError(reason)
     if port is not None:
         ensure_loopback_server(port)
+    return _connect(spec, config)
+
+
+def _connect(spec: str, config: dict) -> can.BusABC:
+    """can.Bus(**config); a remote (loopback) handshake that does not complete within
+    HANDSHAKE_TIMEOUT_S means the port is held by something else."""
+    remote = config["interface"] == "remote"
+    previous = socket.getdefaulttimeout()
+    if remote:
+        socket.setdefaulttimeout(HANDSHAKE_TIMEOUT_S)
     try:
-        return can.Bus(**config)
+        bus = can.Bus(**config)
     except Exception as exc:  # python-can backends raise assorted errors
-        raise BusSpecError(f"cannot open bus {spec!r}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+        text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        if remote:
+            raise BusSpecError(f"cannot open bus {spec!r}: 127.0.0.1 port {config['channel'].rsplit(':', 1)[1].rstrip('/')} "
+                               f"does not answer as a loopback bus server ({text}); something else holds it? "
+                               f"use --bus loopback:<other port>") from None
+        raise BusSpecError(f"cannot open bus {spec!r}: {text}") from None
+    finally:
+        if remote:
+            socket.setdefaulttimeout(previous)
+    if remote:
+        bus.socket.settimeout(None)
+    return bus
+
+
+def _cause(exc: BaseException) -> str:
+    text = str(exc).splitlines()[0] if str(exc) else ""
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+class ResilientBus(can.BusABC):
+    """A bus that survives its own failure: recv/send never raise; on a failure the cause is
+    printed once (one line, stderr), the bus is reopened with backoff (RECONNECT_BACKOFF_S) and,
+    when that has not worked for `give_up_s`, `gave_up` is set. `down` tells the process to go
+    to FAULT or the safe state while the bus is away."""
+
+    def __init__(self, spec: str, who: str = "bus", give_up_s: float = BUS_GIVE_UP_S, reconnect: bool = True,
+                 log=sys.stderr):
+        self.spec = resolve(spec)
+        self.who = who
+        self.give_up_s = give_up_s
+        self.reconnect = reconnect
+        self.log = log
+        self._config = parse(self.spec)
+        self._port = self._config.pop("_port", None)
+        self._inner = open_bus(self.spec)
+        self._lock = threading.Lock()
+        self.failures = []            # (monotonic time, cause) of every failure
+        self.reconnects = 0
+        self.down_since = None
+        self.gave_up = False
+        self._next_try = 0.0
+        self._tries = 0
+        self.channel_info = getattr(self._inner, "channel_info", self.spec)
+        super().__init__(channel=self.spec)
+
+    @property
+    def down(self) -> bool:
+        return self.down_since is not None
+
+    @property
+    def cause(self) -> str | None:
+        return self.failures[-1][1] if self.failures else None
+
+    def _fail(self, exc: BaseException) -> None:
+        with self._lock:
+            if self.down_since is not None:
+                return
+            now = time.monotonic()
+            self.down_since = now
+            self.failures.append((now, _cause(exc)))
+            self._next_try, self._tries = now + RECONNECT_BACKOFF_S[0], 0
+            inner, self._inner = self._inner, None
+        what = f"reconnecting for up to {self.give_up_s:.1f} s" if self.reconnect else "no reconnect"
+        print(f"{self.who}: bus {self.spec} failed ({_cause(exc)}); {what}", file=self.log, flush=True)
+        try:
+            inner.shutdown()
+        except Exception:
+            pass
+
+    def _try_reopen(self) -> None:
+        now = time.monotonic()
+        if self.gave_up or now < self._next_try:
+            return
+        if not self.reconnect or now - self.down_since > self.give_up_s:
+            self.gave_up = True
+            print(f"{self.who}: bus {self.spec} still down after {now - self.down_since:.1f} s ({self.cause}); giving up",
+                  file=self.log, flush=True)
+            return
+        self._tries += 1
+        self._next_try = now + RECONNECT_BACKOFF_S[min(self._tries, len(RECONNECT_BACKOFF_S) - 1)]
+        try:
+            inner = _connect(self.spec, dict(self._config))
+        except BusSpecError:
+            return
+        with self._lock:
+            self._inner, self.down_since = inner, None
+            self.reconnects += 1
+        print(f"{self.who}: bus {self.spec} back after {time.monotonic() - self.failures[-1][0]:.2f} s", file=self.log, flush=True)
+
+    def _recv_internal(self, timeout):
+        inner = self._inner
+        if inner is None:
+            self._try_reopen()
+            time.sleep(min(timeout or 0.05, 0.05))
+            return None, False
+        try:
+            return inner.recv(timeout), False
+        except Exception as exc:    # WebsocketClosed, OSError, can.CanError ...: the bus is gone
+            self._fail(exc)
+            return None, False
+
+    def send(self, msg, timeout=None):
+        inner = self._inner
+        if inner is None:
+            raise can.CanOperationError(f"bus {self.spec} is down ({self.cause})")
+        try:
+            inner.send(msg, timeout)
+        except Exception as exc:
+            self._fail(exc)
+            raise can.CanOperationError(f"bus {self.spec} failed ({_cause(exc)})") from None
+
+    def status(self) -> dict:
+        return {"spec": self.spec, "failures": [{"t_monotonic": round(t, 4), "cause": c} for t, c in self.failures],
+                "reconnects": self.reconnects, "down": self.down, "gave_up": self.gave_up}
+
+    def shutdown(self):
+        inner, self._inner = self._inner, None
+        if inner is not None:
+            try:
+                inner.shutdown()
+            except Exception:      # a dead socket's close handshake: nothing left to close
+                pass
+        super().shutdown()

@@ -24,6 +24,9 @@ CRC_SIGNAL = "crc8"
 # A forward counter jump of up to this many is accepted (up to 2 lost frames);
 # 0 is a repeated (stale) frame, more is a wrong sequence.
 COUNTER_MAX_DELTA = 3
+# ... unless the message was away longer than the counter window (this many of its periods):
+# then any number of frames may be lost, the counter says nothing, the first good frame resynchronises
+COUNTER_WINDOW_PERIODS = COUNTER_MAX_DELTA + 0.5
 # Rejection kinds, in the order the checks run.
 REJECT_KINDS = ("unknown_id", "dlc", "crc", "counter_repeated", "counter_jump", "range")
 
@@ -145,6 +148,7 @@ class Receiver:
         self.clock = clock
         self.rejected = Counter({kind: 0 for kind in REJECT_KINDS})
         self.lost_frames = 0
+        self.resyncs = 0             # counters taken afresh after a gap longer than the window
         self._state = {name: _RxState() for name in self.accept}
 
     @property
@@ -163,12 +167,16 @@ class Receiver:
             return None
         state = self._state[spec.name]
         counter = None
+        now = self.clock() if now is None else now
         if spec.data_id is not None:
             if not e2e.check(spec.data_id, data):
                 self.rejected["crc"] += 1
                 return None
             counter = data[6] >> 4
-            if state.counter is not None:
+            if (state.counter is not None and spec.cycle_time_s is not None and state.rx_time_s is not None
+                    and now - state.rx_time_s > COUNTER_WINDOW_PERIODS * spec.cycle_time_s):
+                self.resyncs += 1          # a gap longer than the window: take this frame as the new start
+            elif state.counter is not None:
                 delta = e2e.counter_delta(state.counter, counter)
                 if delta == 0:
                     self.rejected["counter_repeated"] += 1
@@ -189,7 +197,7 @@ class Receiver:
         state.counter = counter
         state.counter_fail = max(state.counter_fail - 1, 0)
         state.values = values
-        state.rx_time_s = self.clock() if now is None else now
+        state.rx_time_s = now
         state.frames_ok += 1
         return spec.name, values, counter
 
@@ -215,4 +223,5 @@ class Receiver:
 
     def stats(self) -> dict:
         return {"rejected": dict(self.rejected), "rejected_total": self.rejected_total, "lost_frames": self.lost_frames,
+                "resyncs": self.resyncs,
                 "accepted": {name: state.frames_ok for name, state in self._state.items()}}

@@ -51,3 +51,11 @@ GATE_BRAKE_RELEASE_NMPS = 10000.0  # release ramp of the brakes after a command 
 # --- receive checks (both ends) ----------------------------------------------------------------
 RX_TIMEOUT_CYCLE_MULTIPLE = 10   # openpilot/opendbc: a message is stale after 10 of its periods
 RX_COUNTER_FAIL_LIMIT = 5        # counter_fail hysteresis: invalid at 5, -1 per good frame
+
+# --- re-meeting after a gate release (lost commands) -----------------------------------------
+# Sent minus applied (VEH_BRAKE) brake torque beyond this on a wheel means the gate has released:
+# the ECU then starts its rate limits from the applied torques. Above rate x (dead time + lag) of
+# the front brakes (7000 N m/s x 80 ms = 560 N m), which a clean run stays within (nominal: 218 N m).
+# The gate, while released, accepts commands this far above what it applied lately, so that an
+# ECU that has not yet seen the release (gap below this) is not locked out either.
+BRAKE_REMEET_GAP_NM = 600.0

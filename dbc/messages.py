@@ -2,10 +2,14 @@
 
 Frames of one sample (the six VEH_* frames of a plant step, the four SCN_* frames of
 a scenario announcement, the two command frames of an ECU cycle) share one alive
-counter value; the assemblers below only emit a value when every frame of a group
-carries the same counter, so a consumer never mixes two samples.
+counter value. GroupAssembler only emits a value when every frame of a group carries
+the same counter, so a consumer never mixes two samples. SampleAssembler, for the
+vehicle state and the commands, tolerates a lost frame: it keeps the latest frame of
+each message with its sample age and stands in for a missing one from that (state:
+dead reckoning of the pose, zero-order hold of the rest) over at most MAX_PREDICT_SAMPLES.
 """
 
+import math
 from dataclasses import dataclass
 
 from dbc.codec import Packer
@@ -31,6 +35,7 @@ _SCENARIO_SIGNALS = {   # ScenarioInfo field -> (message, signal)
     "prebrake_decel_mps2": ("SCN_BRAKE", "prebrake_decel"), "prebrake_start_x_m": ("SCN_BRAKE", "prebrake_start_x"),
 }
 _INT_FIELDS = ("scenario_id", "set_id")
+MAX_PREDICT_SAMPLES = 2      # a missing frame is predicted from one at most this many samples (20 ms of state) older
 
 
 @dataclass(frozen=True)
@@ -133,3 +138,102 @@ def scenario_assembler() -> GroupAssembler:
 
 def command_assembler() -> GroupAssembler:
     return GroupAssembler(COMMAND_MESSAGES, command)
+
+
+def predict_state_values(name: str, values: dict, age_samples: int, sample: dict, period_s: float) -> dict:
+    """A stand-in for the frame `name` of the current sample from its frame `age_samples` older.
+    VEH_POSE: dead reckoning (x, y, yaw integrated over age * period with the sample's velocities
+    and yaw rate, which a 10-20 ms step changes by far less than the pose); VEH_TIME: the step
+    counted on; the rest: zero-order hold (their change over 20 ms is within sensor noise)."""
+    dt = age_samples * period_s
+    if name == "VEH_POSE":
+        dyn = sample.get("VEH_DYN")
+        if dyn is None:
+            return values
+        yaw = values["yaw"]
+        c, s = math.cos(yaw), math.sin(yaw)
+        return {**values, "x": values["x"] + (dyn["vx"] * c - dyn["vy"] * s) * dt,
+                "y": values["y"] + (dyn["vx"] * s + dyn["vy"] * c) * dt, "yaw": yaw + dyn["yaw_rate"] * dt}
+    if name == "VEH_TIME" and values["plant_dt"] > 0:
+        return {**values, "plant_step": values["plant_step"] + round(dt / values["plant_dt"])}
+    return values
+
+
+class SampleAssembler:
+    """Latest accepted frame of each message of a group, with the sample (alive counter,
+    unwrapped) it belongs to. A sample is emitted when its `trigger` frame arrives or, if that
+    was lost, when the first frame of a newer sample shows it is over; a message missing from it
+    is stood in for by `predict(name, values, age, sample)` from its latest frame when that is at
+    most `max_age` samples older and was received within `max_age_s`. Messages in `required` must
+    be of the sample itself. A sample that cannot be built is counted in `voided`."""
+
+    def __init__(self, names: tuple, build, trigger: str, required: tuple = (), max_age: int = MAX_PREDICT_SAMPLES,
+                 predict=None, max_age_s: float | None = None):
+        self.names, self.build, self.trigger = names, build, trigger
+        self.required, self.max_age, self.max_age_s = set(required), max_age, max_age_s
+        self.predict = predict or (lambda name, values, age, sample: values)
+        self._latest = {}            # name -> (unwrapped sample number, values, rx time)
+        self._open = None            # (counter, unwrapped) of the sample being received
+        self._emitted = None         # unwrapped number of the last emitted sample
+        self.complete = self.predicted = self.voided = 0
+
+    def feed(self, name: str, values: dict, counter: int, now: float = 0.0):
+        if name not in self.names:
+            return None
+        out = None
+        if self._open is None:
+            self._open = (counter, 0)
+        elif (counter - self._open[0]) % 16 > 8:          # a late frame of an earlier sample: keep, do not reopen
+            self._latest[name] = (self._open[1] - (self._open[0] - counter) % 16, values, now)
+            return None
+        elif counter != self._open[0]:
+            closing = self._open[1]
+            self._open = (counter, closing + (counter - self._open[0]) % 16)
+            if self._emitted != closing:
+                out = self._emit(closing, now)
+        self._latest[name] = (self._open[1], values, now)
+        if name == self.trigger and self._emitted != self._open[1]:
+            out = self._emit(self._open[1], now)
+        return out
+
+    def _emit(self, number: int, now: float):
+        sample, predicted = {}, False
+        for name in self.names:
+            entry = self._latest.get(name)
+            if entry is None:
+                self.voided += 1
+                return None
+            n, values, rx = entry
+            age = number - n
+            if age == 0:
+                sample[name] = values
+                continue
+            if name in self.required or not 0 < age <= self.max_age or (self.max_age_s is not None and now - rx > self.max_age_s):
+                self.voided += 1
+                return None
+            sample[name] = self.predict(name, values, age, sample)
+            predicted = True
+        self._emitted = number
+        if predicted:
+            self.predicted += 1
+        else:
+            self.complete += 1
+        return self.build(sample)
+
+    def stats(self) -> dict:
+        return {"complete": self.complete, "predicted": self.predicted, "voided": self.voided}
+
+
+def tolerant_state_assembler(period_s: float) -> SampleAssembler:
+    """Vehicle state from VEH_* frames, a lost frame predicted (predict_state_values) from one at
+    most MAX_PREDICT_SAMPLES periods older, received no longer than that plus one period ago."""
+    return SampleAssembler(STATE_MESSAGES, vehicle_state, trigger="VEH_WHEEL",
+                           predict=lambda n, v, age, sample: predict_state_values(n, v, age, sample, period_s),
+                           max_age_s=(MAX_PREDICT_SAMPLES + 1) * period_s)
+
+
+def tolerant_command_assembler(period_s: float) -> SampleAssembler:
+    """Commands: the steer frame (it carries the cycle number) is required; a lost brake frame is
+    held from the previous cycle's (one cycle at most); the gate still checks the result."""
+    return SampleAssembler(COMMAND_MESSAGES, command, trigger="ECU_STEER_CMD", required=("ECU_STEER_CMD",),
+                           max_age=1, max_age_s=1.5 * period_s)

@@ -4,6 +4,7 @@ import argparse
 import json
 import sys
 
+from dbc.bus import BUS_GIVE_UP_S
 from dbc.process import RT_PRIORITY_ECU
 from ecu.runtime import PREFETCH_LEAD_S, SEND_DEADLINE_S, SEND_SLOT_S, SPECULATE_LEAD_S
 
@@ -25,6 +26,8 @@ def build_parser():
     p.add_argument("--controller", default="planar", help="planar | nl-bicycle | lin-bicycle")
     p.add_argument("--lockstep", action="store_true", help="cycle on the plant's samples instead of the wall clock")
     p.add_argument("--summary", default=None, metavar="FILE", help="also write the stop summary JSON here")
+    p.add_argument("--bus-give-up-s", type=float, default=BUS_GIVE_UP_S, metavar="S",
+                   help="a failed bus is reopened with backoff for S seconds, then the ECU stops (summary, rc 1)")
     p.add_argument("--cycles", type=int, default=None, help="stop after this many cycles (default: until SIGINT/SIGTERM)")
     p.add_argument("--send-deadline-ms", type=float, default=SEND_DEADLINE_S * 1e3, help="new solution due this long after the tick")
     p.add_argument("--send-slot-ms", type=float, default=SEND_SLOT_S * 1e3,

@@ -1,11 +1,16 @@
 """The ECU's receive thread: every frame through the shared receiver, the latest
-consistent vehicle-state snapshot and scenario kept for the scheduler."""
+consistent vehicle-state snapshot and scenario kept for the scheduler.
 
+A lost VEH_* frame does not void its sample: dbc.messages.SampleAssembler builds it from
+the freshest frames, predicting the missing group from its previous frame over at most two
+10 ms periods. A receive thread that dies sets `error` (the runtime goes to FAULT)."""
+
+import sys
 import threading
 import time
 
 from dbc import messages
-from dbc.codec import Receiver
+from dbc.codec import Receiver, load_contract
 
 
 class InputMonitor:
@@ -13,7 +18,8 @@ class InputMonitor:
         self.bus = bus
         self.clock = clock
         self.receiver = Receiver(accept=messages.STATE_MESSAGES + messages.SCENARIO_MESSAGES, clock=clock)
-        self._states = messages.state_assembler()
+        period_s = load_contract().spec("VEH_TIME").cycle_time_s
+        self._states = messages.tolerant_state_assembler(period_s)
         self._scenarios = messages.scenario_assembler()
         self._lock = threading.Lock()
         self._new_state = threading.Condition(self._lock)
@@ -21,6 +27,7 @@ class InputMonitor:
         self.state_rx_s = None       # monotonic time its last frame arrived
         self.scenario = None         # latest ScenarioInfo
         self.snapshots = 0
+        self.error = None            # why the receive thread ended, if it did on its own
         self._stop = False
         self._thread = threading.Thread(target=self._run, name="ecu-rx", daemon=True)
 
@@ -32,14 +39,19 @@ class InputMonitor:
         self._thread.join(1.0)
 
     def _run(self):
+        try:
+            self._receive()
+        except Exception as exc:        # the thread must not die silently: the runtime sees `error`
+            if not self._stop:
+                self.error = f"receive thread died: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+                print(f"ecu: {self.error}", file=sys.stderr, flush=True)
+        with self._new_state:
+            self._new_state.notify_all()
+
+    def _receive(self):
         recv, feed = self.bus.recv, self.receiver.feed
         while not self._stop:
-            try:
-                frame = recv(0.1)
-            except Exception:
-                if self._stop:
-                    return
-                raise
+            frame = recv(0.1)
             if frame is None:
                 continue
             now = self.clock()
@@ -47,7 +59,7 @@ class InputMonitor:
             if accepted is None:
                 continue
             name, values, counter = accepted
-            state = self._states.feed(name, values, counter)
+            state = self._states.feed(name, values, counter, now)
             if state is not None:
                 with self._new_state:
                     self.state, self.state_rx_s = state, now
@@ -71,10 +83,13 @@ class InputMonitor:
         with self._new_state:
             while self.snapshots <= after_snapshot:
                 remaining = deadline - self.clock()
-                if remaining <= 0 or self._stop:
+                if remaining <= 0 or self._stop or self.error:
                     return None, self.snapshots, self.scenario
                 self._new_state.wait(remaining)
             return self.state, self.snapshots, self.scenario
+
+    def assembly_stats(self) -> dict:
+        return self._states.stats()
 
     @property
     def rejected_frames(self) -> int:

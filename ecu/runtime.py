@@ -17,6 +17,12 @@ Per cycle k (tick = t0 + k * 35 ms on CLOCK_MONOTONIC):
   4. command frames, then ECU_STATUS / ECU_COUNTERS / ECU_TIMING / ECU_REF.
 Lockstep: the tick is a new plant sample instead of the wall clock; the solve runs
 synchronously (deterministic), deadlines are not judged.
+
+Faults from outside: a bus that is down or a receive thread that died is FAULT like stale
+inputs; a bus given up on (dbc.bus.ResilientBus) or a plant silent for PLANT_GONE_EXIT_S ends
+the run with a summary and `stop_reason`. When the brakes actually applied (VEH_BRAKE) have
+fallen well below what was sent (the gate released them after lost commands) or after FAULT,
+the brake rate limits start from the applied torques, so the ECU and the gate meet again.
 """
 
 import gc
@@ -30,7 +36,7 @@ import numpy as np
 from dbc import messages
 from dbc.codec import Packer
 from dbc.process import RT_PRIORITY_ECU, emit_summary, stop_on_signals
-from dbc.limits import ECU_CYCLE_S, GATE_BRAKE_RELEASE_NMPS
+from dbc.limits import BRAKE_REMEET_GAP_NM, ECU_CYCLE_S, GATE_BRAKE_RELEASE_NMPS
 from dbc.reference import lane_change_reference
 from ecu import rt
 from ecu.inputs import InputMonitor
@@ -51,6 +57,7 @@ GC_SLACK_S = 0.020               # young-generation collection only with this mu
 GC_EVERY_CYCLES = 20
 HISTORY = 1 << 17                # per-cycle records kept (ring): 76 min at 35 ms, fixed memory
 LOCKSTEP_IDLE_EXIT_S = 10.0      # lockstep: stop when the plant has been silent this long
+PLANT_GONE_EXIT_S = 5.0          # real time: stop (summary, rc 1) when the plant has been silent this long (model s)
 RSS_EVERY_CYCLES = 250           # resident-memory sample for the summary (memory must not grow)
 MODE = {name: i for i, name in enumerate(messages.ECU_MODES)}
 STATUS = {name: i for i, name in enumerate(messages.SOLVER_STATUS)}
@@ -144,6 +151,9 @@ class EcuRuntime:
         self.send_errors = 0
         self.last_outcome = None
         self.errors = []
+        self.stop_reason = None          # why the run ended on its own (None: signal, cycle count or lockstep end)
+        self.fault_cause = None          # the latest reason for FAULT other than stale inputs
+        self.remeets = 0                 # cycles whose rate limits started from VEH_BRAKE
 
     # --- helpers ------------------------------------------------------------------------------
     def _set_mode(self, mode: int, k: int):
@@ -184,6 +194,34 @@ class EcuRuntime:
             self._open_cycle = None
             self._delivered = (job, sent)
             return sent
+
+    def _rate_start(self, state, reset: bool):
+        """Brake torques the next command's rate limits start from: what was sent, or the torques
+        applied (VEH_BRAKE) where those are lower after a FAULT or a gate release."""
+        if state is None:
+            return self.sent_brake.copy()
+        applied = np.asarray(state.brake_torque_nm, float)
+        if reset or np.any(self.sent_brake - applied > BRAKE_REMEET_GAP_NM):
+            return np.minimum(self.sent_brake, applied)
+        return self.sent_brake.copy()
+
+    def _bus_fault(self) -> str | None:
+        """Why the inputs cannot be trusted apart from their age: the bus down, the receive thread dead."""
+        if getattr(self.bus, "down", False):
+            return f"bus down ({self.bus.cause})"
+        return self.inputs.error
+
+    def _check_stop(self, now_s: float) -> bool:
+        """The run ends on its own when the bus is given up or the plant has gone (real time)."""
+        if getattr(self.bus, "gave_up", False):
+            self.stop_reason = f"bus {self.bus.spec} given up after {self.bus.give_up_s:.1f} s ({self.bus.cause})"
+        elif not self.lockstep and self.had_valid_inputs:
+            _, state_rx, _ = self.inputs.latest()
+            if state_rx is not None and now_s - state_rx > PLANT_GONE_EXIT_S * self.time_dilation:
+                self.stop_reason = f"plant silent for more than {PLANT_GONE_EXIT_S:.1f} s"
+        if self.stop_reason:
+            print(f"ecu: stopping: {self.stop_reason}", file=sys.stderr, flush=True)
+        return self.stop_reason is not None
 
     def _fallback_command(self, k: int):
         if self.plan is None:
@@ -237,6 +275,11 @@ class EcuRuntime:
             state, state_rx, scenario = self.inputs.latest()
             input_age = tick_s - state_rx if state_rx is not None else float("inf")
             fresh = state is not None and scenario is not None and input_age <= self.stale_s
+        bus_fault = self._bus_fault()
+        if bus_fault:
+            fresh = False
+            if bus_fault != self.fault_cause and self.had_valid_inputs:
+                self.fault_cause = bus_fault
         outcome = None
         solver_status = STATUS["NOT_RUN"]
         command = None
@@ -251,8 +294,10 @@ class EcuRuntime:
                 c.init_cycles += 1
         else:
             self.had_valid_inputs = True
-            issued = self.sent_brake.copy()
             reset, self.need_reset = self.need_reset, False
+            issued = self._rate_start(state, reset)
+            if not np.array_equal(issued, self.sent_brake):
+                self.remeets += 1
             if self.lockstep:
                 outcome = self.worker.solve_now(k, state, scenario, reset, issued)
             else:
@@ -333,13 +378,15 @@ class EcuRuntime:
                 sleep_until(next_tick - self.prefetch_lead_s)
                 state, _, scenario = self.inputs.latest()
                 if state is not None and scenario is not None and not self.need_reset:
-                    self.worker.prefetch(state, scenario, self.sent_brake.copy(), warm_qp=self.speculate_lead_s <= 0)
+                    self.worker.prefetch(state, scenario, self._rate_start(state, False), warm_qp=self.speculate_lead_s <= 0)
                 if self.speculate_lead_s > 0:
                     sleep_until(next_tick - self.speculate_lead_s)
                     self._speculate_until(next_tick - self.respeculate_stop_s)
             tick = clock.wait_next()
             self.counters.skipped_slots += tick.skipped
             self.cycle(tick.k, tick.tick_s, tick.lateness_s)
+            if self._check_stop(tick.tick_s):
+                break
             self._gc_in_slack(tick.k, clock.t0 + clock.k * self.period_s)
 
     def _speculate_until(self, stop_s: float):
@@ -349,12 +396,11 @@ class EcuRuntime:
         timing-bench`, 10 interleaved runs each: with the re-runs 10/10 runs met both p99
         targets (the tick kept 86 % of the answers, median), without them 8/10 and 7/10 (88 %,
         but 48 % in the worst run)."""
-        issued = self.sent_brake.copy()
         seen = self.inputs.snapshots
         state, _, scenario = self.inputs.latest()
         while True:
             if state is not None and scenario is not None and not self.need_reset:
-                self.worker.speculate(state, scenario, issued)
+                self.worker.speculate(state, scenario, self._rate_start(state, False))
             remaining = stop_s - time.monotonic()
             if remaining <= 0:
                 return
@@ -369,6 +415,8 @@ class EcuRuntime:
         idle_since = time.monotonic()
         while not self.stop_requested and (self.max_cycles is None or self.counters.cycles < self.max_cycles):
             state, seen, _ = self.inputs.wait_new_state(seen, 0.5)
+            if self._check_stop(time.monotonic()):
+                break
             if state is None:
                 if self.had_valid_inputs and time.monotonic() - idle_since > LOCKSTEP_IDLE_EXIT_S:
                     break
@@ -413,6 +461,9 @@ class EcuRuntime:
             "fallback_cycles": c.fallback_cycles, "fault_cycles": c.fault_cycles, "init_cycles": c.init_cycles,
             "stale_input_cycles": c.stale_input_cycles, "rejected_frames": self.inputs.rejected_frames,
             "rx": self.inputs.receiver.stats(), "snapshots": self.inputs.snapshots,
+            "samples": self.inputs.assembly_stats(), "remeet_cycles": self.remeets,
+            "stop_reason": self.stop_reason, "fault_cause": self.fault_cause,
+            "bus": self.bus.status() if hasattr(self.bus, "status") else None,
             "injected_delays": self.worker.injection.delays_done, "injected_failures": self.worker.injection.failures_done,
             "period_ms_mean": round(float(np.mean(periods)) * 1e3, 4) if len(periods) else None,
             "period_ms_p99_dev": _pct(np.abs(periods - ECU_CYCLE_S), 99) if len(periods) else None,
@@ -434,7 +485,7 @@ class EcuRuntime:
 
 
 def main(args) -> int:
-    from dbc.bus import BusSpecError, open_bus
+    from dbc.bus import BusSpecError, ResilientBus
     from ecu.controller import CONTROLLERS, Controller
     if args.controller not in CONTROLLERS:
         print(f"ecu run: unknown controller {args.controller!r}; choose one of {', '.join(CONTROLLERS)}", file=sys.stderr)
@@ -447,7 +498,7 @@ def main(args) -> int:
               file=sys.stderr)
         return 2
     try:
-        bus = open_bus(args.bus)
+        bus = ResilientBus(args.bus, who="ecu", give_up_s=args.bus_give_up_s)
     except BusSpecError as exc:
         print(f"ecu run: {exc}", file=sys.stderr)
         return 2
@@ -467,4 +518,4 @@ def main(args) -> int:
     finally:
         bus.shutdown()
     emit_summary(summary, args.summary)
-    return 0
+    return 1 if summary["stop_reason"] else 0

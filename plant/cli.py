@@ -4,6 +4,8 @@ import argparse
 import json
 import sys
 
+from dbc.bus import BUS_GIVE_UP_S
+
 DESCRIPTION = """Vehicle plant simulator (double-track, Magic Formula tyres, hydraulic brakes).
 
   run        simulate a scenario as a process on the bus (real time or lockstep with the ECU)
@@ -23,6 +25,8 @@ def build_parser():
     mode.add_argument("--lockstep", action="store_true", help="advance one ECU cycle per valid command")
     p.add_argument("--truth", default=None, metavar="FILE", help="write ground truth at full rate to this CSV")
     p.add_argument("--summary", default=None, metavar="FILE", help="also write the stop summary JSON here")
+    p.add_argument("--bus-give-up-s", type=float, default=BUS_GIVE_UP_S, metavar="S",
+                   help="a failed bus is reopened with backoff for S seconds, then the plant stops (summary, rc 1)")
     p.add_argument("--params", default=None, metavar="FILE", help="vehicle parameter file (default: plant/params/sedan.toml)")
     p.add_argument("--wait-for-ecu", type=float, default=30.0, metavar="S",
                    help="real time: hold the initial state until ECU status frames appear, at most S seconds")

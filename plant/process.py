@@ -5,6 +5,12 @@ frames every 10 ms (their DBC cycle), the scenario every 100 ms, overruns counte
 Lockstep: one ECU cycle (35 ms of simulation) per valid command, state published once
 per cycle; deterministic and as fast as the CPU allows. Same frames on the same bus.
 Commands pass the SafetyGate before they reach the actuators.
+
+A lost command frame does not void the cycle (dbc.messages.tolerant_command_assembler). A bus
+that fails (dbc.bus.ResilientBus) puts the gate into its safe state at once (brakes ramp off,
+steering holds) until the bus is back; a bus given up on ends the run with a summary and rc 1.
+Ground truth is written as the run goes (TruthRecorder.write_pending each tick, the file
+flushed every TRUTH_FLUSH_S), so a crash loses at most the last second of it.
 """
 
 import sys
@@ -13,7 +19,6 @@ import time
 from collections import deque
 
 from dbc import messages
-from dbc.bus import open_bus
 from dbc.codec import Packer, Receiver
 from dbc.process import RT_PRIORITY_PLANT, drop_realtime, emit_summary, set_fifo, stop_on_signals
 from dbc.limits import ECU_CYCLE_S
@@ -24,6 +29,8 @@ STATE_PERIOD_S = 0.010               # VEH_* GenMsgCycleTime
 SCENARIO_PERIOD_S = 0.100            # SCN_* GenMsgCycleTime
 LOCKSTEP_COMMAND_TIMEOUT_S = 10.0    # wall time without a command before a lockstep run gives up
 REPUBLISH_WAIT_S = 0.2               # while waiting for the ECU, re-announce the current sample
+TRUTH_FLUSH_S = 1.0                  # ground truth reaches the file at least this often (wall s)
+ACCEPT_LOG = 4096                    # gate acceptances kept for the fault campaign's recovery figure
 
 
 class PlantProcess:
@@ -40,7 +47,7 @@ class PlantProcess:
         self.silence = (silence_at_s, silence_at_s + silence_for_s) if silence_at_s is not None else None
         self.packer = Packer()
         self.receiver = Receiver(accept=messages.COMMAND_MESSAGES + messages.ECU_TELEMETRY_MESSAGES)
-        self.commands = messages.command_assembler()
+        self.commands = messages.tolerant_command_assembler(ECU_CYCLE_S)
         self.gate = SafetyGate()
         self.truth = None
         if truth_path:
@@ -57,16 +64,24 @@ class PlantProcess:
         self.max_lateness_s = 0.0
         self.send_errors = 0
         self.sched = "SCHED_OTHER (lockstep: not real time)"
+        self.ecu_mode = None          # latest ecu_mode from ECU_STATUS
+        self.accept_log = []          # (monotonic reception time, ecu_mode then) of accepted commands
+        self.t0_monotonic = None      # monotonic time of model time 0 (real time)
+        self._last_truth_flush = time.monotonic()
+        self.error = None
 
     # --- bus side ---------------------------------------------------------------------------
     def _rx_loop(self):
+        try:
+            self._receive()
+        except Exception as exc:    # never silently: the run ends with the cause (plant safe state on the way)
+            if not self.stop_requested:
+                self.error = f"receive thread died: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+                print(f"plant: {self.error}", file=sys.stderr, flush=True)
+
+    def _receive(self):
         while not self.stop_requested:
-            try:
-                frame = self.bus.recv(0.1)
-            except Exception:
-                if self.stop_requested:
-                    return
-                raise
+            frame = self.bus.recv(0.1)
             if frame is None:
                 continue
             now = time.monotonic()
@@ -76,7 +91,8 @@ class PlantProcess:
             name, values, counter = accepted
             if name == "ECU_STATUS":
                 self._ecu_seen.set()
-            command = self.commands.feed(name, values, counter)
+                self.ecu_mode = int(values["ecu_mode"])
+            command = self.commands.feed(name, values, counter, now)
             if command is not None:
                 with self._inbox_ready:
                     self._inbox.append((command, now))
@@ -97,6 +113,7 @@ class PlantProcess:
         if self._silent():
             return
         state = self.sim.measurement(self.sim.step_count)
+        self.gate.note_applied(state.brake_torque_nm)
         self._send(messages.state_frames(self.packer, state, self.sim.dt_s, self.samples % 16))
         self.samples += 1
 
@@ -107,6 +124,27 @@ class PlantProcess:
         self.announcements += 1
 
     # --- simulation side ------------------------------------------------------------------------
+    def _offer(self, command, now_s, received_at_s, received_monotonic):
+        if self.gate.offer(command, now_s, received_at_s) and len(self.accept_log) < ACCEPT_LOG:
+            self.accept_log.append((round(received_monotonic, 6), self.ecu_mode))
+
+    def _bus_failed(self, now_s: float) -> bool:
+        """The bus is down or the receive thread died: safe state now; True once the run must end."""
+        if getattr(self.bus, "down", False) or self.error:
+            self.gate.release(now_s)
+        if getattr(self.bus, "gave_up", False) and self.error is None:
+            self.error = f"bus {self.bus.spec} given up after {self.bus.give_up_s:.1f} s ({self.bus.cause})"
+        return self.error is not None
+
+    def _flush_truth(self, force: bool = False):
+        if self.truth is None:
+            return
+        self.truth.write_pending()
+        now = time.monotonic()
+        if force or now - self._last_truth_flush >= TRUTH_FLUSH_S:
+            self.truth.flush()
+            self._last_truth_flush = now
+
     def _apply_gate(self):
         self.sim.set_command(self.gate.angle_rad, self.gate.brake_nm)
 
@@ -130,6 +168,7 @@ class PlantProcess:
         dil = self.time_dilation
         tick_wall = TICK_S * dil
         t0 = time.monotonic()
+        self.t0_monotonic = t0
         k = 0
         next_state_t = 0.0
         next_scenario_t = 0.0
@@ -147,7 +186,10 @@ class PlantProcess:
             model_now = (now - t0) / dil          # the gate judges freshness on the model's clock
             while self._inbox:
                 command, received_at = self._inbox.popleft()
-                self.gate.offer(command, model_now, (received_at - t0) / dil)
+                self._offer(command, model_now, (received_at - t0) / dil, received_at)
+            if self._bus_failed(model_now):
+                print(f"plant: stopping: {self.error}", file=sys.stderr, flush=True)
+                break
             self.gate.tick(model_now, TICK_S)
             self._apply_gate()
             # integrate up to the wall clock: the world does not wait for a late plant
@@ -160,6 +202,7 @@ class PlantProcess:
                 if self.sim.time_s >= next_scenario_t - 1e-9:
                     self.publish_scenario()
                     next_scenario_t += SCENARIO_PERIOD_S
+            self._flush_truth()
             k = max(k + 1, int((time.monotonic() - t0) / tick_wall))   # late: skip ticks, never burst
 
     def run_lockstep(self):
@@ -174,6 +217,9 @@ class PlantProcess:
                 if not self._inbox:
                     self._inbox_ready.wait(REPUBLISH_WAIT_S)
                 item = self._inbox.popleft() if self._inbox else None
+            if self._bus_failed(self.sim.time_s):
+                print(f"plant: stopping: {self.error}", file=sys.stderr, flush=True)
+                break
             if item is None:
                 if time.monotonic() - last_progress > LOCKSTEP_COMMAND_TIMEOUT_S:
                     raise TimeoutError(f"lockstep: no valid ECU command for {LOCKSTEP_COMMAND_TIMEOUT_S:.0f} s; "
@@ -183,8 +229,8 @@ class PlantProcess:
                     self.publish_state()
                 continue
             last_progress = time.monotonic()
-            command, _ = item
-            self.gate.offer(command, self.sim.time_s, self.sim.time_s)
+            command, received_at = item
+            self._offer(command, self.sim.time_s, self.sim.time_s, received_at)
             self._apply_gate()
             for _ in range(steps_per_cycle):
                 self._step()
@@ -193,16 +239,16 @@ class PlantProcess:
             if cycles % round(SCENARIO_PERIOD_S / ECU_CYCLE_S) == 0:
                 self.publish_scenario()
             self.publish_state()
+            self._flush_truth()
 
     def run(self) -> dict:
         rx = threading.Thread(target=self._rx_loop, name="plant-rx", daemon=True)
         rx.start()
         wall0, cpu0 = time.monotonic(), time.process_time()
-        error = None
         try:
             (self.run_lockstep if self.lockstep else self.run_realtime)()
         except TimeoutError as exc:
-            error = str(exc)
+            self.error = str(exc)
         finally:
             self.stop_requested = True
             drop_realtime()          # the truth file is written after the real-time part, not at FIFO priority
@@ -216,17 +262,20 @@ class PlantProcess:
                 "realtime_factor": round(self.sim.time_s / wall, 2) if wall > 0 else None,
                 "overruns": self.overruns, "max_lateness_ms": round(self.max_lateness_s * 1e3, 3),
                 "samples_published": self.samples, "frames_sent": self.frames_sent, "send_errors": self.send_errors,
-                "gate": self.gate.stats(), "rx": self.receiver.stats(), "sched": self.sched, "error": error}
+                "gate": self.gate.stats(), "rx": self.receiver.stats(), "commands": self.commands.stats(),
+                "sched": self.sched, "error": self.error, "t0_monotonic": self.t0_monotonic,
+                "gate_accepts": self.accept_log, "truth_rows": self.truth.rows_written if self.truth else None,
+                "bus": self.bus.status() if hasattr(self.bus, "status") else None}
 
 
 def main(args) -> int:
-    from dbc.bus import BusSpecError
+    from dbc.bus import BusSpecError, ResilientBus
     from plant.params import load_vehicle_params
     from plant.scenario import ScenarioError, load_scenario
     try:
         scenario = load_scenario(args.scenario)
         params = load_vehicle_params(args.params) if args.params else load_vehicle_params()
-        bus = open_bus(args.bus)
+        bus = ResilientBus(args.bus, who="plant", give_up_s=args.bus_give_up_s)
     except (ScenarioError, BusSpecError, FileNotFoundError) as exc:
         print(f"plant run: {exc}", file=sys.stderr)
         return 2

@@ -1,8 +1,9 @@
 """Ground-truth recorder: every plant step's full state, forces and actuator values to CSV.
 
 Rows go into preallocated numpy chunks (a few microseconds per row, no allocation in the
-loop); text formatting (~50 us per 60-column row in CPython) happens only in flush()/close(),
-so a real-time plant can defer it to a quiet moment or to the end of the run. The file is a
+loop); text formatting (~15 us per row in CPython) happens in write_pending()/flush()/close().
+The plant calls write_pending() every tick and flush() every second, so a crash loses at most
+the last second of ground truth. The file is a
 plain CSV: one header line with the column names (SI units in the names, documented in
 plant.vehicle.TRUTH_COLUMNS), then one line per step.
 """
@@ -50,17 +51,26 @@ class TruthRecorder:
         self._n += 1
         self.rows_appended += 1
 
-    def flush(self) -> None:
-        """Format and write every buffered row, then flush the file."""
+    def write_pending(self) -> None:
+        """Format every buffered row into the file's buffer (no flush): called each plant tick,
+        a couple of rows at ~15 us each, so the text never piles up for the end of the run."""
         if self.closed:
             return
         fmt = self._line_fmt
         write = self._fh.write
         for block in self._full + [self._chunk[: self._n]]:
-            write("".join([fmt % tuple(r) for r in block.tolist()]))
-            self.rows_written += len(block)
+            if len(block):
+                write("".join([fmt % tuple(r) for r in block.tolist()]))
+                self.rows_written += len(block)
         self._full = []
         self._n = 0
+
+    def flush(self) -> None:
+        """Format and write every buffered row, then flush the file (to the OS: a crash of the
+        process after this loses nothing written so far)."""
+        if self.closed:
+            return
+        self.write_pending()
         self._fh.flush()
 
     def close(self) -> None:

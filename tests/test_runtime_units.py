@@ -97,6 +97,8 @@ def test_speculation_reruns_on_each_snapshot_that_comes_in_before_the_stop(monke
     """EcuRuntime._speculate_until: one speculation on the latest snapshot, one more on each
     newer snapshot until the stop time, none after a refused (stale, reset) state. Stand-ins
     for the inputs and the worker: what is tested is the loop's policy."""
+    from types import SimpleNamespace
+
     import numpy as np
 
     from ecu.runtime import EcuRuntime
@@ -107,7 +109,7 @@ def test_speculation_reruns_on_each_snapshot_that_comes_in_before_the_stop(monke
             self.snapshots = 0
 
         def latest(self):
-            return "s0", 0.0, "sc"
+            return S["s0"], 0.0, "sc"
 
         def wait_new_state(self, seen, timeout_s):
             assert timeout_s > 0
@@ -122,17 +124,27 @@ def test_speculation_reruns_on_each_snapshot_that_comes_in_before_the_stop(monke
             self.calls = []
 
         def speculate(self, state, scenario, issued):
-            self.calls.append((state, scenario, tuple(issued)))
+            self.calls.append((state.name, scenario, tuple(issued)))
 
+    S = {n: SimpleNamespace(name=n, brake_torque_nm=(1.0, 2.0, 0.0, 0.0)) for n in ("s0", "s1", "s2")}
     rt = EcuRuntime.__new__(EcuRuntime)
     rt.sent_brake, rt.need_reset = np.array([1.0, 2.0, 0.0, 0.0]), False
-    rt.inputs, rt.worker = Inputs([("s1", "sc"), ("s2", "sc")]), Worker()
+    rt.inputs, rt.worker = Inputs([(S["s1"], "sc"), (S["s2"], "sc")]), Worker()
     rt._speculate_until(float("inf"))
     assert [c[0] for c in rt.worker.calls] == ["s0", "s1", "s2"]
     assert all(c[2] == (1.0, 2.0, 0.0, 0.0) for c in rt.worker.calls)
-    rt.worker, rt.inputs = Worker(), Inputs([("s1", "sc")])
+    rt.worker, rt.inputs = Worker(), Inputs([(S["s1"], "sc")])
     rt._speculate_until(0.0)                   # the stop time has passed: the latest snapshot only
     assert [c[0] for c in rt.worker.calls] == ["s0"]
-    rt.worker, rt.inputs, rt.need_reset = Worker(), Inputs([("s1", "sc")]), True
+    rt.worker, rt.inputs, rt.need_reset = Worker(), Inputs([(S["s1"], "sc")]), True
     rt._speculate_until(float("inf"))          # a reset is due: the tick prepares afresh, nothing ahead
     assert rt.worker.calls == []
+    # the gate released the brakes (lost commands): the applied torques are far below the sent ones,
+    # so the rate limits start from VEH_BRAKE; a small gap (actuator lag) leaves the sent ones
+    rt.worker, rt.need_reset = Worker(), False
+    rt.sent_brake = np.array([3000.0, 3000.0, 900.0, 900.0])
+    released = SimpleNamespace(name="r", brake_torque_nm=(100.0, 2500.0, 0.0, 850.0))
+    rt.inputs = Inputs([(released, "sc")])
+    rt._speculate_until(float("inf"))
+    assert rt.worker.calls[0][2] == (1.0, 2.0, 0.0, 0.0)      # s0: its applied torques are far below the sent ones too
+    assert rt.worker.calls[1][2] == (100.0, 2500.0, 0.0, 850.0)

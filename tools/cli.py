@@ -13,6 +13,8 @@ DESCRIPTION = """User tools of the HIL NMPC prototype.
   bus-check   two processes exchange protected frames; round trip, losses, rejections
   dbc-report  messages, senders, cycle times, bus load, unprotected messages
   timing-bench  the demo N times: latency, period jitter, solve time per run, against the targets
+  faults      a gateway between an ECU-side and a plant-side bus that drops, delays, duplicates... frames
+  fault-campaign  the standard fault matrix through the gateway; table, results.json and a plot
 
 Bus specs (--bus): socketcan:vcan0 | loopback[:PORT] | auto | interface=NAME,channel=CH[,bitrate=N]
 """
@@ -28,6 +30,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", default="planar", help="planar | nl-bicycle | lin-bicycle")
     p.add_argument("-o", "--output", default="out/demo", help="directory for trace, truth, summaries, plots")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--faults", default=None, metavar="SPEC",
+                   help="run the ECU behind the fault gateway (`hil faults --help`), e.g. drop=VEH_*:0.10")
 
     p = sub.add_parser("record", help="record a bus to a candump -L log")
     p.add_argument("--bus", default="auto")
@@ -69,6 +73,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help="pass ARG to `ecu run` (repeatable), e.g. --ecu-arg=--speculate-lead-ms=0")
     p.add_argument("--json", action="store_true")
 
+    p = sub.add_parser("faults", help="fault gateway between an ECU-side and a plant-side bus",
+                       description=__import__("tools.faults", fromlist=["x"]).__doc__,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--ecu-bus", required=True, help="the bus the ECU is on (bus spec)")
+    p.add_argument("--plant-bus", required=True, help="the bus the plant (and the recorder) is on")
+    p.add_argument("--spec", default="", help="faults: KIND=GLOB:ARG,... or a .toml file (see above)")
+    p.add_argument("--seed", type=int, default=None, help="random seed (overrides seed= in the spec; default 0)")
+    p.add_argument("--duration", type=float, default=None, help="stop after S seconds (default: until SIGINT/SIGTERM)")
+    p.add_argument("--summary", dest="json_out", default=None, metavar="FILE", help="also write the counts JSON here")
+
+    p = sub.add_parser("fault-campaign", help="the standard fault matrix (real processes, real time); results.json")
+    p.add_argument("-o", "--output", required=True, metavar="DIR")
+    p.add_argument("--cases", default=None, help="comma-separated case names (default: all)")
+    p.add_argument("--json", action="store_true", help="print results.json instead of the table")
+
     p = sub.add_parser("dbc-report", help="DBC messages, cycle times, bus load at 500 kbit/s")
     p.add_argument("--dbc", default=None)
     p.add_argument("--json", action="store_true")
@@ -104,6 +123,12 @@ def main(argv=None) -> int:
     if args.command == "timing-bench":
         from tools import timing_bench
         return timing_bench.main(args)
+    if args.command == "faults":
+        from tools import faults
+        return faults.main(args)
+    if args.command == "fault-campaign":
+        from tools import fault_campaign
+        return fault_campaign.main(args)
     if args.command == "dbc-report":
         from tools import dbc_report
         return dbc_report.main(args)
