@@ -27,7 +27,7 @@ from dbc import loopback
 
 BITRATE = 500_000
 HANDSHAKE_TIMEOUT_S = 1.5        # a port held by something that is not a loopback server: error within 2 s
-BUS_GIVE_UP_S = 5.0              # a failed bus is reopened with backoff for this long, then the process gives up
+BUS_GIVE_UP_S = 3.0              # a failed bus is reopened with backoff for this long, then the process gives up
 RECONNECT_BACKOFF_S = (0.05, 0.1, 0.2, 0.5, 1.0)   # waits between reopen attempts (the last one repeats)
 
 
@@ -206,19 +206,18 @@ class ResilientBus(can.BusABC):
             inner, self._inner = self._inner, None
         what = f"reconnecting for up to {self.give_up_s:.1f} s" if self.reconnect else "no reconnect"
         print(f"{self.who}: bus {self.spec} failed ({_cause(exc)}); {what}", file=self.log, flush=True)
-        try:
-            inner.shutdown()
-        except Exception:
-            pass
+        _close(inner)
 
     def _try_reopen(self) -> None:
         now = time.monotonic()
-        if self.gave_up or now < self._next_try:
+        if self.gave_up:
             return
         if not self.reconnect or now - self.down_since > self.give_up_s:
             self.gave_up = True
             print(f"{self.who}: bus {self.spec} still down after {now - self.down_since:.1f} s ({self.cause}); giving up",
                   file=self.log, flush=True)
+            return
+        if now < self._next_try:
             return
         self._tries += 1
         self._next_try = now + RECONNECT_BACKOFF_S[min(self._tries, len(RECONNECT_BACKOFF_S) - 1)]
@@ -260,8 +259,14 @@ class ResilientBus(can.BusABC):
     def shutdown(self):
         inner, self._inner = self._inner, None
         if inner is not None:
-            try:
-                inner.shutdown()
-            except Exception:      # a dead socket's close handshake: nothing left to close
-                pass
+            _close(inner)
         super().shutdown()
+
+
+def _close(bus) -> None:
+    """Shut a bus down that may be dead: its close handshake may fail, and then nothing is left to close
+    (marked shut, so python-can does not try again, with a traceback, when it is collected)."""
+    try:
+        bus.shutdown()
+    except Exception:
+        bus._is_shutdown = True

@@ -215,7 +215,7 @@ class EcuRuntime:
         """The run ends on its own when the bus is given up or the plant has gone (real time)."""
         if getattr(self.bus, "gave_up", False):
             self.stop_reason = f"bus {self.bus.spec} given up after {self.bus.give_up_s:.1f} s ({self.bus.cause})"
-        elif not self.lockstep and self.had_valid_inputs:
+        elif not self.lockstep and self.had_valid_inputs and not getattr(self.bus, "down", False):
             _, state_rx, _ = self.inputs.latest()
             if state_rx is not None and now_s - state_rx > PLANT_GONE_EXIT_S * self.time_dilation:
                 self.stop_reason = f"plant silent for more than {PLANT_GONE_EXIT_S:.1f} s"

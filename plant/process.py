@@ -65,8 +65,9 @@ class PlantProcess:
         self.send_errors = 0
         self.sched = "SCHED_OTHER (lockstep: not real time)"
         self.ecu_mode = None          # latest ecu_mode from ECU_STATUS
-        self.accept_log = []          # (monotonic reception time, ecu_mode then) of accepted commands
+        self.accept_log = []          # [monotonic reception time, ecu_cycle, ecu_mode of that cycle] of accepted commands
         self.t0_monotonic = None      # monotonic time of model time 0 (real time)
+        self._modes = {}              # ecu_cycle -> ecu_mode of the latest status frames
         self._last_truth_flush = time.monotonic()
         self.error = None
 
@@ -92,6 +93,13 @@ class PlantProcess:
             if name == "ECU_STATUS":
                 self._ecu_seen.set()
                 self.ecu_mode = int(values["ecu_mode"])
+                cycle = int(values["ecu_cycle"])
+                self._modes[cycle] = self.ecu_mode
+                if len(self._modes) > 16:
+                    self._modes.pop(next(iter(self._modes)))
+                log = self.accept_log
+                if log and log[-1][1] == cycle and log[-1][2] is None:
+                    log[-1][2] = self.ecu_mode          # the status frame follows its cycle's command
             command = self.commands.feed(name, values, counter, now)
             if command is not None:
                 with self._inbox_ready:
@@ -126,7 +134,8 @@ class PlantProcess:
     # --- simulation side ------------------------------------------------------------------------
     def _offer(self, command, now_s, received_at_s, received_monotonic):
         if self.gate.offer(command, now_s, received_at_s) and len(self.accept_log) < ACCEPT_LOG:
-            self.accept_log.append((round(received_monotonic, 6), self.ecu_mode))
+            cycle = command.ecu_cycle % 65536
+            self.accept_log.append([round(received_monotonic, 6), cycle, self._modes.get(cycle)])
 
     def _bus_failed(self, now_s: float) -> bool:
         """The bus is down or the receive thread died: safe state now; True once the run must end."""
@@ -164,6 +173,8 @@ class PlantProcess:
                 self.publish_scenario()
             waited += 1
             self._ecu_seen.wait(STATE_PERIOD_S * self.time_dilation)
+        print(f"plant: scenario starts ({'ECU seen' if self._ecu_seen.is_set() else 'no ECU status yet'})",
+              file=sys.stderr, flush=True)
         sim_steps_per_tick = TICK_S / self.sim.dt_s
         dil = self.time_dilation
         tick_wall = TICK_S * dil
@@ -249,6 +260,8 @@ class PlantProcess:
             (self.run_lockstep if self.lockstep else self.run_realtime)()
         except TimeoutError as exc:
             self.error = str(exc)
+        if self.error is None and getattr(self.bus, "down", False):
+            self.error = f"scenario ended with the bus {self.bus.spec} down ({self.bus.cause})"
         finally:
             self.stop_requested = True
             drop_realtime()          # the truth file is written after the real-time part, not at FIFO priority

@@ -20,7 +20,9 @@ def pick_bus() -> str:
     return chosen
 
 
-def demo(bus="auto", scenario="nominal", controller="planar", out_dir="out/demo", lockstep=False, ecu_args=()) -> dict:
+def demo(bus="auto", scenario="nominal", controller="planar", out_dir="out/demo", lockstep=False, ecu_args=(),
+         faults: str | None = None) -> dict:
+    """The demo run; `faults`: a tools.faults spec, the ECU then sits behind the fault gateway."""
     from ecu import codegen
     from tools.analyze import analyze
     from tools.session import run_session
@@ -30,7 +32,11 @@ def demo(bus="auto", scenario="nominal", controller="planar", out_dir="out/demo"
     print(f"hil demo: building the {controller} solver if missing ...", file=sys.stderr, flush=True)
     codegen.build(controller, progress=True)
     print(f"hil demo: running {scenario} with {controller} (plant, ECU, recorder as processes) ...", file=sys.stderr, flush=True)
-    run = run_session(bus, scenario, controller, out, lockstep=lockstep, ecu_args=tuple(ecu_args))
+    if faults is not None:
+        from tools.faults import parse_spec
+        parse_spec(faults)                         # a bad spec fails here, before anything starts
+        print(f"hil demo: through the fault gateway: {faults}", file=sys.stderr, flush=True)
+    run = run_session(bus, scenario, controller, out, lockstep=lockstep, ecu_args=tuple(ecu_args), faults=faults)
     if run["plant"] is None or run["ecu"] is None:
         raise RuntimeError(f"the run did not complete; see the logs in {out}/ (plant.txt, ecu.txt)")
     analysis = analyze(run["trace"], truth_path=run["truth"], plots_dir=str(out / "plots"))
@@ -49,7 +55,9 @@ def demo(bus="auto", scenario="nominal", controller="planar", out_dir="out/demo"
         "overshoot_pct": analysis.get("overshoot_pct"), "y_rms_m": analysis.get("y_rms_m"),
         "settling_s": analysis.get("settling_s"), "rise_s": analysis.get("rise_s"),
         "bad_frames": analysis.get("bad_frames"), "plant_overruns": run["plant"]["overruns"],
-        "gate_rejected": run["plant"]["gate"]["rejected_total"], "rt": ecu["rt"],
+        "gate_rejected": run["plant"]["gate"]["rejected_total"], "gate_timeouts": run["plant"]["gate"]["timeouts"],
+        "fault_cycles": ecu["fault_cycles"], "faults": faults,
+        "faults_done": (run["gateway"] or {}).get("faults_total") if faults is not None else None, "rt": ecu["rt"],
         "trace": run["trace"], "truth": run["truth"], "plots": str(out / "plots"),
     }
     return report
@@ -57,7 +65,7 @@ def demo(bus="auto", scenario="nominal", controller="planar", out_dir="out/demo"
 
 def main(args) -> int:
     try:
-        report = demo(args.bus, args.scenario, args.controller, args.output)
+        report = demo(args.bus, args.scenario, args.controller, args.output, faults=getattr(args, "faults", None))
     except (BusSpecError, RuntimeError, ValueError) as exc:
         print(f"hil demo: {exc}", file=sys.stderr)
         return 2
@@ -71,6 +79,13 @@ def main(args) -> int:
   command period {report['period_ms_mean']:.3f} ms mean, p99 deviation {report['period_ms_p99_dev']:.3f} ms, max gap {report['period_ms_max_gap']:.2f} ms
   latency tick->command p99 {report['latency_ms_p99']:.3f} ms, input age p99 {report['input_age_ms_p99']:.2f} ms
   solve time p50 {report['solve_ms_p50']:.3f} ms, p99 {report['solve_ms_p99']:.3f} ms, max {report['solve_ms_max']:.3f} ms (preparation + feedback); feedback after the tick p50 {report['feedback_ms_p50']:.3f} ms, p99 {report['feedback_ms_p99']:.3f} ms
-  scheduling: {report['rt']['sched']}
+  scheduling: {report['rt']['sched']}{_faults_line(report)}
   trace {report['trace']} (candump -L), truth {report['truth']}, plots {report['plots']}/""")
     return 0
+
+
+def _faults_line(report) -> str:
+    if report["faults"] is None:
+        return ""
+    return (f"\n  faults {report['faults']}: done {report['faults_done']}; FAULT cycles {report['fault_cycles']}, "
+            f"gate rejected {report['gate_rejected']}, gate timeouts {report['gate_timeouts']}")

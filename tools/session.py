@@ -1,6 +1,9 @@
 """One run of real processes on a real bus: loopback server (or vcan0), recorder, ECU
 and plant, each its own OS process, started and stopped in order, summaries collected.
-Used by `hil demo`, `hil campaign` and the timing tests."""
+Used by `hil demo`, `hil campaign`, `hil fault-campaign` and the timing tests.
+
+With `faults=SPEC` the ECU gets a bus of its own and the fault gateway (`hil faults`) joins it
+to the plant's bus; the recorder stays on the plant's side, so the trace shows what the plant saw."""
 
 import json
 import os
@@ -24,8 +27,9 @@ def free_port() -> int:
 
 
 @contextmanager
-def bus_for_run(spec: str):
-    """Yield a concrete bus spec; a loopback bus gets its own server for the run (stopped after)."""
+def bus_for_run(spec: str, servers: list | None = None):
+    """Yield a concrete bus spec; a loopback bus gets its own server for the run (stopped after;
+    its process is appended to `servers` when given, for tests that kill it)."""
     spec = resolve(spec)
     if not spec.startswith("loopback"):
         yield spec
@@ -36,6 +40,8 @@ def bus_for_run(spec: str):
         port = free_port()
     proc = subprocess.Popen([PY, "-m", "dbc.loopback", "--port", str(port), "--idle-exit-s", "-1"],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    if servers is not None:
+        servers.append(proc)
     try:
         line = proc.stdout.readline()
         if "ready" not in line:
@@ -77,29 +83,42 @@ def _stop(proc, timeout_s=10.0):
 
 def run_session(bus_spec: str, scenario: str, controller: str, out_dir, lockstep: bool = False,
                 ecu_args=(), plant_args=(), record: bool = True, truth: bool = True,
-                plant_timeout_s: float = 120.0, kill_ecu_at_s: float | None = None) -> dict:
+                plant_timeout_s: float = 120.0, kill_ecu_at_s: float | None = None,
+                faults: str | None = None, kill_bus_at_s: float | None = None, seed: int = 0,
+                from_scenario_start: bool = False, ecu_exit_wait_s: float = 0.0) -> dict:
     """Run plant + ECU (+ recorder) to the end of the scenario. Returns paths and both summaries.
-    `kill_ecu_at_s`: test hook, SIGKILL the ECU this many wall seconds after the plant starts."""
+    `faults`: a fault spec (tools.faults) for the gateway between the ECU's bus and the plant's,
+    with `seed`; None: one bus, no gateway.
+    `kill_ecu_at_s` / `kill_bus_at_s`: test hooks, SIGKILL the ECU / the (plant-side) bus server
+    this many wall seconds after the plant starts, or after its scenario starts with
+    `from_scenario_start`. `ecu_exit_wait_s`: after the plant ends, give the ECU this long to end
+    on its own before SIGTERM (a bus that failed)."""
     from ecu import codegen
     codegen.build(controller, progress=True)     # a no-op when cached; never inside the timed run
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONUNBUFFERED="1")
     paths = {"trace": out / "trace.log", "truth": out / "truth.csv", "ecu_summary": out / "ecu.json",
-             "plant_summary": out / "plant.json"}
+             "plant_summary": out / "plant.json", "gateway_summary": out / "gateway.json"}
     for p in paths.values():
         if p.exists():
             p.unlink()
-    procs = []
-    with bus_for_run(bus_spec) as spec:
+    procs, servers, events = [], [], {}
+    with bus_for_run(bus_spec, servers) as spec, _ecu_side(spec, faults, servers) as ecu_spec:
         try:
+            if faults is not None:
+                gw, log = _start([PY, "-m", "tools.cli", "faults", "--ecu-bus", ecu_spec, "--plant-bus", spec,
+                                  "--spec", faults, "--seed", str(seed), "--summary", str(paths["gateway_summary"])],
+                                 out / "gateway.txt", env=env)
+                procs.append((gw, log))
+                _wait_for_line(out / "gateway.txt", "forwarding", gw, 30)
             if record:
                 rec, log = _start([PY, "-m", "tools.cli", "record", "--bus", spec, "-o", str(paths["trace"])],
                                   out / "recorder.txt", env=env)
                 procs.append((rec, log))
                 _wait_for_line(out / "recorder.txt", "recording", rec, 30)
             mode = ["--lockstep"] if lockstep else []
-            ecu, log = _start([PY, "-m", "ecu.cli", "run", "--bus", spec, "--controller", controller,
+            ecu, log = _start([PY, "-m", "ecu.cli", "run", "--bus", ecu_spec, "--controller", controller,
                                "--summary", str(paths["ecu_summary"]), *mode, *ecu_args], out / "ecu.txt", env=env)
             procs.append((ecu, log))
             # no need to wait for the ECU: the plant holds its initial state until ECU status frames
@@ -111,27 +130,58 @@ def run_session(bus_spec: str, scenario: str, controller: str, out_dir, lockstep
             plant, log = _start(plant_cmd, out / "plant.txt", env=env)
             procs.append((plant, log))
             t_plant = time.monotonic()
-            killed = False
+            t_ref = None if from_scenario_start else t_plant
+            plant_log = out / "plant.txt"
             while plant.poll() is None:
-                if time.monotonic() - t_plant > plant_timeout_s:
+                now = time.monotonic()
+                if now - t_plant > plant_timeout_s:
                     _stop(plant)
                     raise RuntimeError(f"plant did not finish {scenario} within {plant_timeout_s:.0f} s")
-                if kill_ecu_at_s is not None and not killed and time.monotonic() - t_plant > kill_ecu_at_s:
-                    ecu.kill()
-                    killed = True
+                if t_ref is None and "scenario starts" in plant_log.read_text(errors="replace"):
+                    t_ref = now
+                    events["scenario_start_monotonic"] = now
+                if t_ref is not None:
+                    if kill_ecu_at_s is not None and "ecu_kill_monotonic" not in events and now - t_ref > kill_ecu_at_s:
+                        ecu.kill()
+                        events["ecu_kill_monotonic"] = time.monotonic()
+                    if kill_bus_at_s is not None and "bus_kill_monotonic" not in events and now - t_ref > kill_bus_at_s:
+                        servers[0].kill()
+                        events["bus_kill_monotonic"] = time.monotonic()
+                if ecu.poll() is not None and "ecu_exit_monotonic" not in events:
+                    events["ecu_exit_monotonic"] = time.monotonic()
+                time.sleep(0.01)
+            events["plant_exit_monotonic"] = time.monotonic()
+            deadline = time.monotonic() + ecu_exit_wait_s
+            while ecu.poll() is None and time.monotonic() < deadline:
                 time.sleep(0.02)
+            if ecu.poll() is not None and "ecu_exit_monotonic" not in events:
+                events["ecu_exit_monotonic"] = time.monotonic()
             time.sleep(0.1)        # let the last frames reach the recorder
             _stop(ecu)
             if record:
                 _stop(rec)
+            if faults is not None:
+                _stop(gw)
         finally:
             for proc, log in procs:
                 _stop(proc, 5)
                 log.close()
-    result = {"bus": spec, "scenario": scenario, "controller": controller, "lockstep": lockstep,
-              **{k: str(v) for k, v in paths.items()}}
-    for key in ("ecu_summary", "plant_summary"):
+    result = {"bus": spec, "ecu_bus": ecu_spec, "faults": faults, "scenario": scenario, "controller": controller,
+              "lockstep": lockstep, **{k: str(v) for k, v in paths.items()}}
+    for key in ("ecu_summary", "plant_summary", "gateway_summary"):
         p = paths[key]
         result[key.replace("_summary", "")] = json.loads(p.read_text()) if p.exists() else None
     result["plant_returncode"] = plant.returncode
+    result["ecu_returncode"] = ecu.returncode
+    result["events"] = events
     return result
+
+
+@contextmanager
+def _ecu_side(plant_spec: str, faults: str | None, servers: list):
+    """The ECU's bus: the plant's without faults, else a private loopback bus for the gateway."""
+    if faults is None:
+        yield plant_spec
+        return
+    with bus_for_run(f"loopback:{free_port()}", servers) as spec:
+        yield spec
