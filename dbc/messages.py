@@ -36,6 +36,7 @@ _SCENARIO_SIGNALS = {   # ScenarioInfo field -> (message, signal)
 }
 _INT_FIELDS = ("scenario_id", "set_id")
 MAX_PREDICT_SAMPLES = 2      # a missing frame is predicted from one at most this many samples (20 ms of state) older
+LATE_FRAME_PERIODS = 4       # a frame behind the open sample is a late one only within this many periods
 
 
 @dataclass(frozen=True)
@@ -168,13 +169,17 @@ class SampleAssembler:
     be of the sample itself. A sample that cannot be built is counted in `voided`."""
 
     def __init__(self, names: tuple, build, trigger: str, required: tuple = (), max_age: int = MAX_PREDICT_SAMPLES,
-                 predict=None, max_age_s: float | None = None):
+                 predict=None, max_age_s: float | None = None, period_s: float | None = None):
         self.names, self.build, self.trigger = names, build, trigger
         self.required, self.max_age, self.max_age_s = set(required), max_age, max_age_s
         self.predict = predict or (lambda name, values, age, sample: values)
         self._latest = {}            # name -> (unwrapped sample number, values, rx time)
         self._open = None            # (counter, unwrapped) of the sample being received
-        self._emitted = None         # unwrapped number of the last emitted sample
+        self._open_t = 0.0           # when its first frame came
+        # a counter behind the open one is a late frame of an earlier sample only within this time;
+        # after a longer gap (a burst of losses) it is a new sample whatever its counter
+        self._late_s = LATE_FRAME_PERIODS * period_s if period_s else float("inf")
+        self._tried = None           # unwrapped number of the last sample built (or found void)
         self.complete = self.predicted = self.voided = 0
 
     def feed(self, name: str, values: dict, counter: int, now: float = 0.0):
@@ -182,21 +187,24 @@ class SampleAssembler:
             return None
         out = None
         if self._open is None:
-            self._open = (counter, 0)
-        elif (counter - self._open[0]) % 16 > 8:          # a late frame of an earlier sample: keep, do not reopen
+            self._open, self._open_t = (counter, 0), now
+        elif (counter - self._open[0]) % 16 > 8 and now - self._open_t < self._late_s:
+            # a late frame of an earlier sample (reordered): keep it, do not reopen
             self._latest[name] = (self._open[1] - (self._open[0] - counter) % 16, values, now)
             return None
-        elif counter != self._open[0]:
+        elif counter != self._open[0] or now - self._open_t > self._late_s:   # a new sample (or 16 lost)
             closing = self._open[1]
-            self._open = (counter, closing + (counter - self._open[0]) % 16)
-            if self._emitted != closing:
+            self._open = (counter, closing + ((counter - self._open[0]) % 16 or 16))
+            self._open_t = now
+            if self._tried != closing:
                 out = self._emit(closing, now)
         self._latest[name] = (self._open[1], values, now)
-        if name == self.trigger and self._emitted != self._open[1]:
+        if name == self.trigger and self._tried != self._open[1]:
             out = self._emit(self._open[1], now)
         return out
 
     def _emit(self, number: int, now: float):
+        self._tried = number
         sample, predicted = {}, False
         for name in self.names:
             entry = self._latest.get(name)
@@ -213,7 +221,6 @@ class SampleAssembler:
                 return None
             sample[name] = self.predict(name, values, age, sample)
             predicted = True
-        self._emitted = number
         if predicted:
             self.predicted += 1
         else:
@@ -229,11 +236,11 @@ def tolerant_state_assembler(period_s: float) -> SampleAssembler:
     most MAX_PREDICT_SAMPLES periods older, received no longer than that plus one period ago."""
     return SampleAssembler(STATE_MESSAGES, vehicle_state, trigger="VEH_WHEEL",
                            predict=lambda n, v, age, sample: predict_state_values(n, v, age, sample, period_s),
-                           max_age_s=(MAX_PREDICT_SAMPLES + 1) * period_s)
+                           max_age_s=(MAX_PREDICT_SAMPLES + 1) * period_s, period_s=period_s)
 
 
 def tolerant_command_assembler(period_s: float) -> SampleAssembler:
     """Commands: the steer frame (it carries the cycle number) is required; a lost brake frame is
     held from the previous cycle's (one cycle at most); the gate still checks the result."""
     return SampleAssembler(COMMAND_MESSAGES, command, trigger="ECU_STEER_CMD", required=("ECU_STEER_CMD",),
-                           max_age=1, max_age_s=1.5 * period_s)
+                           max_age=1, max_age_s=1.5 * period_s, period_s=period_s)

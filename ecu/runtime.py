@@ -518,4 +518,4 @@ def main(args) -> int:
     finally:
         bus.shutdown()
     emit_summary(summary, args.summary)
-    return 1 if summary["stop_reason"] else 0
+    return 1 if summary["stop_reason"] or bus.down else 0

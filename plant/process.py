@@ -260,14 +260,14 @@ class PlantProcess:
             (self.run_lockstep if self.lockstep else self.run_realtime)()
         except TimeoutError as exc:
             self.error = str(exc)
-        if self.error is None and getattr(self.bus, "down", False):
-            self.error = f"scenario ended with the bus {self.bus.spec} down ({self.bus.cause})"
         finally:
             self.stop_requested = True
             drop_realtime()          # the truth file is written after the real-time part, not at FIFO priority
             rx.join(1.0)
             if self.truth is not None:
                 self.truth.close()
+        if self.error is None and getattr(self.bus, "down", False):
+            self.error = f"scenario ended with the bus {self.bus.spec} down ({self.bus.cause})"
         wall = time.monotonic() - wall0
         return {"mode": "lockstep" if self.lockstep else "realtime", "scenario": self.scenario.name,
                 "sim_time_s": round(self.sim.time_s, 6), "steps": self.sim.step_count, "dt_s": self.sim.dt_s,

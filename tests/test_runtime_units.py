@@ -148,3 +148,60 @@ def test_speculation_reruns_on_each_snapshot_that_comes_in_before_the_stop(monke
     rt._speculate_until(float("inf"))
     assert rt.worker.calls[0][2] == (1.0, 2.0, 0.0, 0.0)      # s0: its applied torques are far below the sent ones too
     assert rt.worker.calls[1][2] == (100.0, 2500.0, 0.0, 850.0)
+
+
+def test_gate_rates_use_reception_times_not_the_cycle_number_in_the_frame():
+    gate = SafetyGate()
+    assert gate.offer(_cmd(0, 0.0, (44.0, 0.0, 0.0, 0.0)), now_s=0.0)
+    # a frame that claims to be 20 cycles later, 28 ms after the last one: the rate allows 28 ms, not 105
+    allowed_28ms = 44.0 + BRAKE_TORQUE_RATE_MAX_FRONT_NMPS * 0.028 * 1.25 + 5.0
+    assert not gate.offer(_cmd(20, 0.0, (allowed_28ms + 20.0, 0.0, 0.0, 0.0)), now_s=0.028)
+    assert gate.rejected["brake_rate"] == 1
+    assert gate.offer(_cmd(21, 0.0, (allowed_28ms - 20.0, 0.0, 0.0, 0.0)), now_s=0.028)
+
+
+def test_a_forward_jump_never_locks_out_the_real_sender():
+    gate = SafetyGate()
+    t = 0.0
+    for k in range(5):
+        assert gate.offer(_cmd(k), now_s=t)
+        t += ECU_CYCLE_S
+    assert gate.offer(_cmd(30), now_s=t - 0.01)          # one stray frame jumps the cycle ahead
+    refused = 0
+    for k in range(5, 12):                               # the real ECU goes on from cycle 5
+        if not gate.offer(_cmd(k), now_s=t):
+            refused += 1
+        t += ECU_CYCLE_S
+    assert refused == 2 and gate.resyncs == 1            # its third consistent frame is followed
+    assert gate.rejected["out_of_order"] == 2 and gate.accepted == 5 + 1 + 5
+    # frames that do not follow each other never make a stream
+    gate2 = SafetyGate()
+    assert gate2.offer(_cmd(100), now_s=0.0)
+    assert not any(gate2.offer(_cmd(k), now_s=0.035 * (i + 1)) for i, k in enumerate((50, 60, 70, 80)))
+    assert gate2.resyncs == 0
+
+
+def test_after_a_release_commands_may_start_from_the_applied_brakes_not_from_zero():
+    from dbc.limits import BRAKE_REMEET_GAP_NM
+    gate = SafetyGate()
+    brakes = (0.0, 0.0, 0.0, 0.0)
+    t = 0.0
+    for k in range(10):
+        brakes = tuple(min(b + 150.0, 1400.0) for b in brakes)
+        assert gate.offer(_cmd(k, 0.0, brakes), now_s=t)
+        gate.note_applied(tuple(b - 200.0 for b in brakes))          # the actuator lags the command
+        t += ECU_CYCLE_S
+    gate.tick(t + 0.2, 0.2)                                          # commands lost: released, ramped to 0
+    assert gate.released and gate.brake_nm == [0.0] * 4 and gate.release_times_s == [pytest.approx(t + 0.2)]
+    applied = 1300.0
+    for _ in range(8):
+        gate.note_applied((applied,) * 4)                            # VEH_BRAKE as the ECU saw it just now
+    # an ECU that steps on from what it saw applied is accepted ...
+    assert gate.offer(_cmd(20, 0.0, (applied + 200.0,) * 4), now_s=t + 0.25)
+    gate.tick(t + 0.6, 0.35)
+    assert gate.released and gate.brake_nm == [0.0] * 4
+    # ... but never more than the re-meet gap plus one cycle's rate above it
+    limit = applied + BRAKE_REMEET_GAP_NM + BRAKE_TORQUE_RATE_MAX_FRONT_NMPS * ECU_CYCLE_S * 1.25 + 5.0
+    assert not gate.offer(_cmd(40, 0.0, (limit + 10.0, 0.0, 0.0, 0.0)), now_s=t + 0.65)
+    gate.release(t + 0.7)
+    assert gate.timeouts == 2                                        # release() counts once per release

@@ -64,3 +64,87 @@ def test_recorder_writes_candump_that_python_can_and_cantools_read(loopback_spec
     decoded = [rx.feed(f, now=f.timestamp) for f in frames]
     assert all(d is not None for d in decoded)
     assert [round(db.decode_message(f.arbitration_id, f.data)["ecu_cycle"]) for f in frames] == list(range(20))
+
+
+def _one_line_rc2(cmd, timeout=120):
+    r = subprocess.run([sys.executable, "-m", *cmd], capture_output=True, text=True, timeout=timeout)
+    lines = [line for line in r.stderr.strip().splitlines() if not line.startswith(("bus auto", "ecu: "))]
+    return r.returncode, lines
+
+
+def test_every_bus_spec_error_is_one_line_with_rc_2():
+    for cmd in (["plant.cli", "run", "--bus", "loopback:99999", "--lockstep"],
+                ["ecu.cli", "run", "--bus", "loopback:99999", "--lockstep"],
+                ["tools.cli", "faults", "--ecu-bus", "loopback:0", "--plant-bus", "loopback"],
+                ["tools.cli", "faults", "--ecu-bus", "loopback", "--plant-bus", "loopback", "--spec", "drop=VEH_*:2"]):
+        rc, lines = _one_line_rc2(cmd)
+        assert rc == 2 and len(lines) == 1, (cmd, lines)
+        assert "outside" in lines[0]
+
+
+def test_a_port_held_by_something_else_is_refused_within_2_s():
+    import socket
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        port = holder.getsockname()[1]
+        t = time.monotonic()
+        with pytest.raises(BusSpecError, match="does not answer as a loopback bus server") as err:
+            open_bus(f"loopback:{port}")
+        assert time.monotonic() - t < 2.0 and "\n" not in str(err.value)
+        rc, lines = _one_line_rc2(["plant.cli", "run", "--bus", f"loopback:{port}", "--lockstep"], timeout=30)
+        assert rc == 2 and len(lines) == 1 and "other port" in lines[0]
+
+
+def _server(port):
+    proc = subprocess.Popen([sys.executable, "-m", "dbc.loopback", "--port", str(port), "--idle-exit-s", "-1"],
+                            stdout=subprocess.PIPE, text=True)
+    assert "ready" in proc.stdout.readline()
+    return proc
+
+
+def test_resilient_bus_reconnects_when_the_server_comes_back_and_gives_up_when_not(capsys):
+    import io
+
+    from dbc.bus import ResilientBus
+    from tools.session import free_port
+    port = free_port()
+    server = _server(port)
+    log = io.StringIO()
+    a = ResilientBus(f"loopback:{port}", who="a", give_up_s=3.0, log=log)
+    b = open_bus(f"loopback:{port}")
+    frame = can.Message(arbitration_id=0x101, data=bytes(8), is_extended_id=False)
+    try:
+        b.send(frame)
+        assert a.recv(1.0) is not None
+        server.kill()
+        server.wait()
+        t = time.monotonic()
+        while not a.down and time.monotonic() - t < 2:
+            a.recv(0.05)
+        assert a.down and "failed" in log.getvalue() and len(log.getvalue().splitlines()) == 1
+        with pytest.raises(can.CanOperationError):
+            a.send(frame)
+        server = _server(port)                                     # the bus comes back
+        while a.down and time.monotonic() - t < 3:
+            a.recv(0.05)
+        assert not a.down and a.reconnects == 1 and not a.gave_up
+        b2 = open_bus(f"loopback:{port}")
+        time.sleep(0.2)
+        b2.send(frame)
+        assert a.recv(1.0) is not None                            # frames flow again
+        b2.shutdown()
+        server.kill()
+        server.wait()
+        t = time.monotonic()
+        while not a.gave_up and time.monotonic() - t < 6:
+            a.recv(0.05)
+        assert a.gave_up and 3.0 <= time.monotonic() - t < 4.5
+        assert "giving up" in log.getvalue().splitlines()[-1]
+        assert a.status()["failures"][0]["cause"].startswith(("WebsocketClosed", "ConnectionResetError", "OSError"))
+    finally:
+        a.shutdown()
+        from dbc.bus import _close
+        _close(b)
+        if server.poll() is None:
+            server.kill()
