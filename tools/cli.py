@@ -74,8 +74,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
 
     p = sub.add_parser("faults", help="fault gateway between an ECU-side and a plant-side bus",
-                       description=__import__("tools.faults", fromlist=["x"]).__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description="Forward frames between two buses through fault rules, per message glob: "
+                                   "drop=VEH_*:0.10, burst=VEH_*:10@1s, delay=ECU_*:5ms±2ms (5ms~2ms: normal), "
+                                   "dup=VEH_POSE:0.01, reorder=VEH_*:0.01, flip=*:1e-4, silent=VEH_*:2s+0.3s, seed=7; "
+                                   "or a TOML file with one table per kind. Details: tools/faults.py.")
     p.add_argument("--ecu-bus", required=True, help="the bus the ECU is on (bus spec)")
     p.add_argument("--plant-bus", required=True, help="the bus the plant (and the recorder) is on")
     p.add_argument("--spec", default="", help="faults: KIND=GLOB:ARG,... or a .toml file (see above)")

@@ -26,6 +26,9 @@ def demo(bus="auto", scenario="nominal", controller="planar", out_dir="out/demo"
     from ecu import codegen
     from tools.analyze import analyze
     from tools.session import run_session
+    if faults is not None:
+        from tools.faults import parse_spec
+        parse_spec(faults)                         # a bad spec fails here, before anything starts
     out = Path(out_dir)
     if bus == "auto":
         bus = pick_bus()
@@ -33,8 +36,6 @@ def demo(bus="auto", scenario="nominal", controller="planar", out_dir="out/demo"
     codegen.build(controller, progress=True)
     print(f"hil demo: running {scenario} with {controller} (plant, ECU, recorder as processes) ...", file=sys.stderr, flush=True)
     if faults is not None:
-        from tools.faults import parse_spec
-        parse_spec(faults)                         # a bad spec fails here, before anything starts
         print(f"hil demo: through the fault gateway: {faults}", file=sys.stderr, flush=True)
     run = run_session(bus, scenario, controller, out, lockstep=lockstep, ecu_args=tuple(ecu_args), faults=faults)
     if run["plant"] is None or run["ecu"] is None:

@@ -6,11 +6,11 @@ import can
 import pytest
 
 from dbc import e2e, messages
-from dbc.codec import COUNTER_WINDOW_PERIODS, Packer, Receiver, load_contract
+from dbc.codec import COUNTER_WINDOW_PERIODS, REJECT_KINDS, Packer, Receiver, load_contract
 from dbc.limits import (BRAKE_TORQUE_MAX_NM, BRAKE_TORQUE_RATE_MAX_FRONT_NMPS, ECU_CYCLE_S, GATE_ANGLE_MARGIN_RAD,
                         GATE_BRAKE_RELEASE_NMPS, GATE_COMMAND_TIMEOUT_CYCLES, GATE_RATE_MARGIN, ROAD_WHEEL_ANGLE_MAX_RAD,
                         ROAD_WHEEL_RATE_MAX_RADPS, RX_COUNTER_FAIL_LIMIT)
-from plant.gate import GATE_BRAKE_OFFSET_NM, SafetyGate
+from plant.gate import GATE_BRAKE_OFFSET_NM, GATE_REJECT_KINDS, SafetyGate
 
 C = load_contract()
 STEER = C.spec("ECU_STEER_CMD")
@@ -40,6 +40,7 @@ def test_crc_table_is_rebuilt_identically_and_short_frames_fail_the_check():
 # --- receiver ------------------------------------------------------------------------------------
 def test_every_kind_of_bad_frame_is_refused_and_counted_one_by_one():
     rx = Receiver(accept=("ECU_STEER_CMD",))
+    assert rx.stats()["rejected"] == {kind: 0 for kind in REJECT_KINDS}      # every kind reported, also at 0
     good = _steer(1)
     for kw in ({"is_extended_id": True}, {"is_remote_frame": True}, {"is_error_frame": True}):
         frame = can.Message(arbitration_id=STEER.frame_id, data=good.data, **{"is_extended_id": False, **kw})
@@ -66,6 +67,8 @@ def test_every_kind_of_bad_frame_is_refused_and_counted_one_by_one():
     for _ in range(2):
         assert rx.feed(_raw_steer(0.3 + 2e-5, counter=0), now=0.0) is None                  # 2 LSB above the range
     assert rx.rejected["range"] == 2
+    assert rx.feed(_raw_steer(-0.3 - 2e-5, counter=0), now=0.0) is None                     # 2 LSB below it
+    rx.rejected["range"] -= 1
     assert rx.stats() == {"rejected": dict(rx.rejected), "rejected_total": 14, "lost_frames": 2, "resyncs": 0,
                           "accepted": {"ECU_STEER_CMD": 3}}
 
@@ -79,7 +82,8 @@ def test_range_edges_are_inside_and_the_clock_is_used_when_no_time_is_given():
     assert rx.age_s("ECU_STEER_CMD") == pytest.approx(0.5)
     assert rx.age_s("ECU_STEER_CMD", now=6.0) == pytest.approx(1.0)
     limit = 10 * STEER.cycle_time_s
-    assert rx.is_valid("ECU_STEER_CMD", now=5.0 + limit)              # exactly 10 periods old: still valid
+    rx.feed(_raw_steer(0.0, counter=3), now=0.0)
+    assert rx.is_valid("ECU_STEER_CMD", now=limit)                    # exactly 10 periods old: still valid
     assert Receiver(accept=("ECU_STEER_CMD",)).accept == {"ECU_STEER_CMD"}
     assert Receiver().accept == set(C.specs)
 
@@ -128,7 +132,7 @@ def test_gate_starts_released_of_nothing_and_reports_exactly_what_it_did():
     assert gate.released is False and gate.commands_allowed is False
     gate.tick(10.0, 1.0)                                  # no command yet: nothing to time out
     assert gate.released is False
-    assert gate.stats() == {"accepted": 0, "rejected": {k: 0 for k in gate.rejected}, "rejected_total": 0, "timeouts": 0,
+    assert gate.stats() == {"accepted": 0, "rejected": {k: 0 for k in GATE_REJECT_KINDS}, "rejected_total": 0, "timeouts": 0,
                             "released": False, "resyncs": 0, "release_times_s": []}
     assert gate.offer(_cmd(1), now_s=0.0)
     assert gate.commands_allowed is True and gate.released is False
