@@ -54,7 +54,7 @@ def test_a_killed_bus_server_is_reported_in_one_line_and_both_stop_non_zero_with
         assert len(failed) == 1 and "reconnecting for up to" in failed[0]
     # the plant went to the safe state at once: the gate released within a tick of the failure
     release = plant["t0_monotonic"] + plant["gate"]["release_times_s"][0]
-    assert 0.0 <= release - ev["bus_kill_monotonic"] < 0.105
+    assert -0.001 <= release - ev["bus_kill_monotonic"] < 0.105      # the kill instant is taken after kill() returned
 
 
 def test_truth_survives_kill_9_of_the_plant_and_the_ecu_stops_when_it_is_gone(tmp_path):
