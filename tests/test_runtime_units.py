@@ -205,3 +205,27 @@ def test_after_a_release_commands_may_start_from_the_applied_brakes_not_from_zer
     assert not gate.offer(_cmd(40, 0.0, (limit + 10.0, 0.0, 0.0, 0.0)), now_s=t + 0.65)
     gate.release(t + 0.7)
     assert gate.timeouts == 2                                        # release() counts once per release
+
+
+def test_a_receive_thread_that_dies_is_reported_and_turns_the_ecu_to_fault(capsys):
+    import time as _time
+
+    from ecu.inputs import InputMonitor
+    from ecu.runtime import EcuRuntime
+
+    class DyingBus:                                       # stands in for a bus whose recv raises
+        def recv(self, timeout):
+            raise OSError("socket gone")
+
+    monitor = InputMonitor(DyingBus())
+    monitor.start()
+    deadline = _time.monotonic() + 2
+    while monitor.error is None and _time.monotonic() < deadline:
+        _time.sleep(0.01)
+    assert monitor.error == "receive thread died: OSError: socket gone"
+    assert "ecu: receive thread died" in capsys.readouterr().err
+    state, seen, _ = monitor.wait_new_state(0, 5.0)       # a waiting lockstep cycle is not left hanging
+    assert state is None
+    rt = EcuRuntime.__new__(EcuRuntime)
+    rt.bus, rt.inputs = DyingBus(), monitor
+    assert rt._bus_fault() == monitor.error

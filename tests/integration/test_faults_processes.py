@@ -34,7 +34,12 @@ def test_veh_frames_lost_through_the_gateway_do_not_fault_the_ecu(tmp_path):
     assert 0.07 < dropped / (dropped + gateway["forwarded"]["plant->ecu"]) < 0.13 * 6 / 10 + 0.07
     assert set(gateway["faults"]["drop"]) <= {"VEH_TIME", "VEH_DYN", "VEH_POSE", "VEH_STEER_ACC", "VEH_BRAKE", "VEH_WHEEL"}
     assert ecu["samples"]["predicted"] > 50                  # samples with a lost frame were built, not voided
-    assert _trace_figures(run["trace"])["fault_cycles"] == 0  # FAULT never came while the plant ran
+    # a sample is void only when one message was lost 3 times in a row (p = 1e-3 per message and sample);
+    # two voids in a row (4 losses) leave the ECU 30 ms without a snapshot, which is FAULT by design (STATE_STALE_S).
+    # In ~40 % of runs that happens once (700 samples x 6 messages x 1e-4): a FAULT cycle or two, never more here
+    voided = ecu["samples"]["voided"]
+    assert voided < 0.02 * ecu["snapshots"]
+    assert _trace_figures(run["trace"])["fault_cycles"] <= 3
     assert plant["gate"]["timeouts"] == 0 and plant["error"] is None
 
 
