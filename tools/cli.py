@@ -4,8 +4,8 @@ import argparse
 import sys
 
 from dbc.cli_policy import add_debug_argument, run
-from tools.commands import (analyze, bench, bus_check, campaign, dbc_report, demo, identify, monitor, record,
-                            solver_bench, timing_bench, vcan)
+from tools.commands import (analyze, bench, bus_check, campaign, dbc_report, demo, fault_campaign, faults, identify,
+                            monitor, record, solver_bench, timing_bench, vcan)
 
 DESCRIPTION = """User tools of the HIL NMPC prototype.
 
@@ -18,6 +18,8 @@ DESCRIPTION = """User tools of the HIL NMPC prototype.
   vcan          bring vcan0 up (`hil vcan up`) or say why it cannot (`hil vcan status`)
   bus-check     two processes exchange protected frames; round trip, losses, rejections
   dbc-report    messages, senders, cycle times, bus load, unprotected messages
+  faults        a gateway between an ECU-side and a plant-side bus that drops, delays, duplicates... frames
+  fault-campaign  the standard fault matrix through the gateway; table, results.json and a plot
   timing-bench  the demo N times: latency, period jitter, solve time per run, against the targets
   solver-bench  the C solver alone on a recorded closed-loop sequence: phase times, iterations, solution check
   bench         closed loop in one process against the plant model (no bus): solve times and KPIs
@@ -25,7 +27,8 @@ DESCRIPTION = """User tools of the HIL NMPC prototype.
 Bus specs (--bus): socketcan:vcan0 | loopback[:PORT] | auto | interface=NAME,channel=CH[,bitrate=N]
 """
 
-COMMANDS = (demo, record, analyze, campaign, identify, monitor, vcan, bus_check, dbc_report, timing_bench, solver_bench, bench)
+COMMANDS = (demo, record, analyze, campaign, identify, monitor, vcan, bus_check, dbc_report, faults, fault_campaign,
+            timing_bench, solver_bench, bench)
 
 
 def build_parser() -> argparse.ArgumentParser:
