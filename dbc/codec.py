@@ -2,8 +2,9 @@
 
 The packer sets the alive counter and the CRC (computed last, as opendbc's CANPacker).
 The receiver checks DLC, CRC, counter progression and signal ranges, never takes
-values from a bad frame, counts each kind of rejection, and tracks freshness against
-the cycle time in the DBC (anchor-openpilot.md §3.3, §7 items 6-7).
+values from a bad frame, counts each kind of rejection, and keeps each message's reception
+time (as opendbc's parser does). The freshness limits the processes apply are in
+docs/can-contract.md §3.1.
 """
 
 import math

@@ -1,9 +1,9 @@
 """Physical limits and timing shared by the ECU's constraints and the plant's safety gate.
 
-One place for each constant (design.md "Style to follow"; openpilot's defence in
-depth, anchor-openpilot.md §7 item 9): the NMPC constrains itself to these values and
+One place for each constant (defence in depth, as openpilot's controls and panda's safety
+modes share their limits): the NMPC constrains itself to these values and
 the actuator-side gate in the plant enforces them with a small margin on top.
-Sources are Chowdhri et al. 2021 (paper-notes §3) unless stated.
+Sources are Chowdhri et al. 2021 (docs/models.md §4.3, docs/scenarios.md §5) unless stated.
 """
 
 import math
@@ -13,9 +13,9 @@ ECU_CYCLE_S = 0.035            # paper §4.2: t_s chosen to match the other ECUs
 HORIZON_STEPS = 30             # paper §4.2: N_p = 30 (1.05 s)
 
 # --- steering --------------------------------------------------------------------
-STEERING_RATIO = 15.0          # paper-notes §5 assumption (Toyota C/D segment 13.5-16)
+STEERING_RATIO = 15.0          # docs/scenarios.md §5 assumption (Toyota C/D segment 13.5-16)
 # (10): the extracted "+-17 deg" SWA is physically inconsistent with a_y,max 5.83 m/s^2;
-# paper-notes §3.1 takes +-170 deg SWA.
+# docs/scenarios.md §5 takes +-170 deg SWA.
 STEERING_WHEEL_ANGLE_MAX_RAD = math.radians(170.0)
 ROAD_WHEEL_ANGLE_MAX_RAD = STEERING_WHEEL_ANGLE_MAX_RAD / STEERING_RATIO
 # (11): +-800 deg/s at the steering wheel
@@ -34,7 +34,7 @@ BRAKE_TORQUE_RATE_MAX_NMPS = (BRAKE_TORQUE_RATE_MAX_FRONT_NMPS, BRAKE_TORQUE_RAT
                               BRAKE_TORQUE_RATE_MAX_REAR_NMPS, BRAKE_TORQUE_RATE_MAX_REAR_NMPS)
 
 # --- vehicle-state envelope (7)-(9) -----------------------------------------------------
-SPEED_MIN_MPS = 5.0            # paper-notes §3.1 assumption: keeps 1/vx terms conditioned
+SPEED_MIN_MPS = 5.0            # docs/scenarios.md §5 assumption: keeps 1/vx terms conditioned
 SPEED_MAX_MPS = 30.0           # just above the 100 km/h top test speed
 SIDESLIP_MAX_RAD = math.radians(5.0)        # (8)
 SIDESLIP_RATE_MAX_RADPS = math.radians(25.0)  # (9)

@@ -16,7 +16,7 @@ import threading
 import time
 
 DEFAULT_PORT = 54701
-HOST = "127.0.0.1"      # never anything but loopback (design.md "Transports")
+HOST = "127.0.0.1"      # never anything but loopback (docs/can-contract.md §5)
 
 
 def is_listening(port: int, timeout_s: float = 0.2) -> bool:

@@ -6,7 +6,7 @@ x = 0, y = 0, heading 0, at the set speed, at t = 0. It drives `lead_in_s` at th
 lane change is triggered when its front bumper (CG + lf + front overhang) is
 `trigger_gap_m` from the rear of the stationary lead vehicle.
 
-Reference slope (paper-notes §1.2): k = logistic_slope_for_c2(C2, 25 m/s, C1).
+Reference slope (docs/scenarios.md §3): k = logistic_slope_for_c2(C2, 25 m/s, C1).
 - ref_slope = "nominal" (Sets 1-3, pre-braking, nominal): k of the nominal case, C2 = 5 at
   25 m/s (~0.154 1/m) whatever the run's speed and c2, so the path geometry (and the DTC
   geometry) is the same at every speed.

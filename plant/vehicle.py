@@ -8,7 +8,7 @@ lagged load-transfer accelerations. Wheel order fl, fr, rl, rr (dbc.limits.WHEEL
 Forces: Magic Formula tyres with combined slip and load dependence (plant.tyre) at quasi-static
 wheel loads (longitudinal + lateral transfer with roll-centre heights and roll-stiffness split,
 paper eq. (22)-(23)); aerodynamic drag; rolling resistance as a wheel torque; cross-wind side
-force and yaw moment (paper-notes §8.1); front-wheel drive from a PI speed controller that
+force and yaw moment (docs/scenarios.md §4); front-wheel drive from a PI speed controller that
 yields to braking (zero drive torque and a held integrator while any brake command is above
 drive_yield_brake_cmd_nm) and is capped by the power limit P r / v; optional ABS (plant.abs,
 per scenario); a static-friction standstill state (braked, stopped car held exactly at rest).
@@ -96,7 +96,7 @@ class VehicleSim:
         g = GRAVITY_MPS2
         L = p.wheelbase_m
         m = p.mass_kg
-        # --- load transfer coefficients (paper eq. (22)-(23), paper-notes §3.2)
+        # --- load transfer coefficients (paper eq. (22)-(23), docs/models.md §1)
         kf, kr = p.roll_stiffness_front_nmprad, p.roll_stiffness_rear_nmprad
         h_roll = p.cg_height_m - (p.lr_m * p.roll_centre_height_front_m + p.lf_m * p.roll_centre_height_rear_m) / L
         denom = kf + kr - m * g * h_roll
@@ -422,7 +422,7 @@ class VehicleSim:
             sum_fy += fyb
             sum_mz += xw * fyb - yw * fxb
 
-        # --- aerodynamics and cross-wind (paper-notes §8.1), wind blowing towards road -y
+        # --- aerodynamics and cross-wind (docs/scenarios.md §4), wind blowing towards road -y
         drag = self._c_drag * vx * (vx if vx >= 0.0 else -vx)
         vw = self.scenario.wind_speed_mps
         if vw > 0.0:

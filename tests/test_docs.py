@@ -33,3 +33,18 @@ def test_relative_links_resolve(page):
 def test_no_reference_to_notes_outside_the_repository(page):
     hits = [line for line in page.read_text().splitlines() if OUTSIDE.search(line)]
     assert not hits, f"{page.relative_to(ROOT)} refers to notes outside the repository: {hits[0]!r}"
+
+
+def _repository_files():
+    """Every tracked source, data and doc file (git ls-files: what a user's clone holds)."""
+    import subprocess
+    out = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
+    suffixes = (".py", ".toml", ".dbc", ".sh", ".md", ".cfg", ".txt")
+    return [ROOT / f for f in out if f.endswith(suffixes) and f != "tests/test_docs.py"]
+
+
+def test_no_file_of_the_repository_points_outside_it():
+    hits = [f"{path.relative_to(ROOT)}:{i}: {line.strip()}"
+            for path in _repository_files() if path.is_file()
+            for i, line in enumerate(path.read_text(errors="replace").splitlines(), 1) if OUTSIDE.search(line)]
+    assert not hits, "references to documents a clone does not have:\n" + "\n".join(hits[:20])

@@ -1,7 +1,7 @@
 """Control KPIs as pure functions on numpy arrays (no I/O): step response, RMS tracking
 errors, distance to collision (DTC), footprint overlap, g-g and Kamm-circle utilisation.
 
-Conventions (paper-notes §8.4 assumptions, MATLAB `stepinfo` defaults):
+Conventions (docs/kpis.md §2 assumptions, MATLAB `stepinfo` defaults):
 
 - step response of the lateral position y(t) from the lane-change trigger on;
   A = y_final - y_initial;
@@ -11,7 +11,7 @@ Conventions (paper-notes §8.4 assumptions, MATLAB `stepinfo` defaults):
 - settling time T_s: from t[0] until |y - y_final| stays within 2 % of |A| for good;
 - RMS = sqrt(mean(e^2)); NRMSE = RMS / max|ref| * 100 (percent).
 
-DTC geometry (paper Fig. 5, paper-notes §1.1): the lateral distance between the lead
+DTC geometry (paper Fig. 5, docs/scenarios.md §2): the lateral distance between the lead
 vehicle's left-rear corner and the SV's right-front corner at the instant the SV's
 right-front corner reaches the lead's rear (x); any overlap of the SV footprint
 (rectangle oriented with the yaw angle) with the lead's rectangle is a collision and
@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# --- SV footprint: paper-notes §1.1 [ASSUMPTION] (Corolla/Prius class) ------------------------
+# --- SV footprint: docs/scenarios.md §2 [ASSUMPTION] (Corolla/Prius class) ------------------------
 SV_WIDTH_M = 1.80          # Corolla E210 / Prius are 1.76-1.78 m wide without mirrors
 SV_CG_TO_FRONT_M = 1.95    # l_f (1.05 m) + 0.9 m front overhang
 SV_CG_TO_REAR_M = 2.65     # 4.6 m overall length - 1.95 m
@@ -35,7 +35,7 @@ WHEEL_LOCK_SLIP = 0.5      # past the tyre's peak (kappa ~ 0.1-0.15) by far: the
 WHEEL_LOCK_MIN_S = 0.05    # longer than an ABS cycle's momentary dip
 WHEEL_LOCK_MIN_SPEED_MPS = 2.0
 
-# --- step-response conventions (paper-notes §8.4 [ASSUMPTION]) ---------------------------------
+# --- step-response conventions (docs/kpis.md §2 [ASSUMPTION]) ---------------------------------
 SETTLING_BAND = 0.02       # 2 % of the step amplitude
 RISE_LOW, RISE_HIGH = 0.10, 0.90
 

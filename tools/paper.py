@@ -1,8 +1,8 @@
-"""The published numbers of Chowdhri et al. 2021 as data (paper-notes §7), for the report.
+"""The published numbers of Chowdhri et al. 2021 as data (the paper's Sec. 7), for the report.
 
 Units as in the paper: M_p, RMS in percent, T_s / T_r in s, DTC / D_off in m, wind in
 km/h, a_y,max in m/s^2. The paper's RMS percentages have an unknown denominator
-(paper-notes §8.4); ours are RMS / max|ref| * 100, so those columns are not like for like.
+(docs/kpis.md §2); ours are RMS / max|ref| * 100, so those columns are not like for like.
 """
 
 CONTROLLERS = ("planar", "nl-bicycle", "lin-bicycle")

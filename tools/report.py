@@ -240,7 +240,7 @@ def _series(runs, set_id, field, xs, key):
 def _section_figure(runs, out_dir, fig, set_id, field, xs, xlabel, bar, notes):
     from tools import plots
     lines = [f"## Fig. {fig}: DTC and overshoot, Set {set_id} over {xlabel}", "",
-             "The paper publishes these only as charts (no numbers, paper-notes §7.1); the qualitative claims are "
+             "The paper publishes these only as charts (no numbers, the paper's Sec. 7); the qualitative claims are "
              "checked below.", ""]
     header = [xlabel] + [f"DTC {c} [m]" for c in paper.CONTROLLERS] + [f"M_p {c} [%]" for c in paper.CONTROLLERS]
     rows = []
@@ -406,7 +406,7 @@ DEFINITIONS_MD = """## KPI definitions used here
 - **Time base**: control KPIs on plant simulation time, from the lane-change trigger (CG x reaches the
   announced trigger_x) to the end of the run; timing KPIs on the CAN frame timestamps.
 - **M_p** (overshoot) = max(0, max y − y_final) / |y_final − y_trigger| × 100 on the lateral position, with
-  y_final the last value of y (MATLAB `stepinfo` default; paper-notes §8.4 assumption).
+  y_final the last value of y (MATLAB `stepinfo` default; docs/kpis.md §2 assumption).
 - **T_r** (rise time): 10 % → 90 % of the step y_trigger → y_final.
 - **T_s** (settling time): from the trigger until |y − y_final| stays within 2 % of the step.
 - **RMS** = sqrt(mean(e²)) of y − y_ref, ψ − ψ_ref and r − r_ref (paper Eq. 29), with the reference rebuilt from
@@ -414,7 +414,7 @@ DEFINITIONS_MD = """## KPI definitions used here
   RMS / max|reference| × 100; the "y RMS [%]", "ψ RMS [%]", "ψ̇ RMS [%]" columns are NRMSE.
 - **DTC**: lateral distance between the lead vehicle's left-rear corner and the SV's right-front corner when that
   corner reaches the lead's rear (paper Fig. 5); SV 1.8 m wide, CG to front 1.95 m, CG to rear 2.65 m
-  (paper-notes §1.1 assumptions); any overlap of the yaw-oriented SV rectangle with the lead's rectangle is a
+  (docs/scenarios.md §2 assumptions); any overlap of the yaw-oriented SV rectangle with the lead's rectangle is a
   collision, and then DTC = 0.
 - **D_off** = y_ref − y at the end of the run. **a_y,max** = max |a_y| (accelerometer on the bus).
 - **β** = atan(v_y / v_x); β̇ by central differences.
@@ -427,18 +427,18 @@ NOTES_MD = """## Why our numbers may differ from the paper
   project's own double-track plant with Magic-Formula tyres (plant/). Tyre saturation, steering dynamics and
   brake hydraulics differ, so absolute DTC and overshoot differ.
 - **Reference**: the sigmoid's exact form and the meaning of C1/C2 are not in the paper; we use a logistic in x
-  with C1 = 3.5 m and C2 read as the reference's peak lateral acceleration (paper-notes §1.2). The lead
+  with C1 = 3.5 m and C2 read as the reference's peak lateral acceleration (docs/scenarios.md §3). The lead
   geometry, the 30 m trigger and the inflection point are assumptions, which shifts DTC directly.
 - **T_r**: the paper's T_r = 0.53 s with a_y,max = 5.83 m/s² is only possible for a ≈ 0.9 m lateral shift, so
-  its T_r cannot be a 10–90 % rise of the full lane change (paper-notes §1.2 consistency warning). Do not
+  its T_r cannot be a 10–90 % rise of the full lane change (docs/scenarios.md §3 consistency warning). Do not
   expect our 10–90 % T_r to match.
 - **RMS normalisation**: the paper reports RMS in percent without stating the denominator; its ψ̇ RMS values
   of 36–500 % point to a near-zero denominator such as the mean of the reference, and Tables 6 and 7 give
-  different RMS for the same nominal run (paper-notes §7.3). Ours is RMS / max|ref| × 100; the raw RMS values are
+  different RMS for the same nominal run (docs/kpis.md §2). Ours is RMS / max|ref| × 100; the raw RMS values are
   in results.json (y_rms_m, psi_rms_rad, r_rms_radps).
 - **Settling band and overshoot reference** are not stated in the paper; ours are MATLAB `stepinfo` defaults.
 - **Benchmarks**: the paper's Sec. 4.1 linear-MPC details are missing; our benchmark controllers follow the
-  paper-notes §6 assumptions.
+  docs/scenarios.md §5 assumptions.
 """
 
 
@@ -461,7 +461,7 @@ def write_report(results: list, out_dir) -> Path:
     lines = ["# HIL NMPC campaign report", "",
              f"Generated {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}: {len(runs)} runs, "
              f"{len(runs) - n_failed} ok, {n_failed} failed. Reference: Chowdhri et al. 2021, Control Eng. Practice "
-             "106, 104654 (numbers from shared/spec/paper-notes.md §7).", ""]
+             "106, 104654 (https://doi.org/10.1016/j.conengprac.2020.104654, Sec. 7).", ""]
     lines += _section_nominal(runs)
     lines += _section_table(runs, "## Table 6: Set 3, lateral wind (paper Table 6)", paper.TABLE6_COLUMNS,
                             paper.TABLE6, "3", "wind_kmh", "v_w [km/h]", lambda k: f"{k:g}",

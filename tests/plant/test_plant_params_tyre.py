@@ -18,7 +18,7 @@ def test_default_sedan_values(params):
     assert params.wheelbase_m == pytest.approx(2.70)
     with pytest.raises(dataclasses.FrozenInstanceError):
         params.mass_kg = 1.0
-    # brake gains reproduce the paper's torque caps (13)-(14) at P_max (paper-notes §5)
+    # brake gains reproduce the paper's torque caps (13)-(14) at P_max (docs/scenarios.md §5)
     assert params.brake_torque_max_front_nm == pytest.approx(BRAKE_TORQUE_MAX_FRONT_NM)
     assert params.brake_torque_max_rear_nm == pytest.approx(BRAKE_TORQUE_MAX_REAR_NM)
     # static loads sum to the weight

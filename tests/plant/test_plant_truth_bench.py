@@ -10,7 +10,7 @@ from plant.truth import TruthRecorder, read_truth_csv
 from plant.vehicle import TRUTH_COLUMNS
 
 
-def test_truth_columns_cover_the_brief():
+def test_truth_columns_cover_every_logged_quantity():
     cols = set(TRUTH_COLUMNS)
     for name in ("time_s", "x_m", "y_m", "vx_mps", "steer_cmd_rad", "brake_cmd_fl_nm", "wind_fy_n"):
         assert name in cols

@@ -218,7 +218,7 @@ def test_speed_controller_holds_and_prebrake_ramps(make_sim, params):
 
 
 def test_cross_wind_pushes_south(make_sim, params):
-    """paper-notes §8.1: at 90 km/h the 70 km/h cross-wind gives ~1.75 kN towards -y; with no
+    """docs/scenarios.md §4: at 90 km/h the 70 km/h cross-wind gives ~1.75 kN towards -y; with no
     steering the car drifts to -y and yaws to the right (force ahead of the CG)."""
     sim = make_sim(wind_mps=70 / 3.6)
     sim.advance(0.01)
