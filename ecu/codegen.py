@@ -25,10 +25,11 @@ import sys
 import tempfile
 import time
 import tomllib
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
-from ecu import blasfeo, calibration, layout as L
+from ecu import blasfeo, calibration
+from ecu import layout as L
 from ecu.codegen_patch import PATCH_VERSION, apply_all
 
 _ROOT = Path(__file__).resolve().parent
@@ -52,7 +53,7 @@ def casadi_dir() -> Path:
     return Path(spec.origin).parent
 
 
-@lru_cache(maxsize=None)
+@cache
 def _compiler_version(cc: str) -> str:
     try:
         return subprocess.run([cc, "-dumpfullversion"], capture_output=True, text=True, check=True).stdout.strip()

@@ -31,7 +31,8 @@ import numpy as np
 
 from dbc import limits
 from dbc.contract import ScenarioInfo, VehicleState
-from ecu import calibration, codegen, layout as L, online
+from ecu import calibration, codegen, online
+from ecu import layout as L
 from ecu.csolver import SolverLibrary
 from ecu.layout import CONTROLLERS
 
@@ -98,7 +99,7 @@ class Controller:
 
     # --- construction -------------------------------------------------------------------
     @classmethod
-    def load(cls, name: str, build_if_missing: bool = True, progress: bool = True) -> "Controller":
+    def load(cls, name: str, build_if_missing: bool = True, progress: bool = True) -> Controller:
         so = codegen.library_path(name)
         if not so.exists():
             if not build_if_missing:

@@ -121,7 +121,7 @@ class CasadiOps:
     (elementwise, like numpy; both branches of `where` are evaluated, so neither may be NaN)."""
 
     def __init__(self):
-        import casadi as ca   # build time only
+        import casadi as ca  # build time only
         self.ca = ca
 
     def asarray(self, v, dtype=None):
@@ -155,7 +155,7 @@ class CasadiOps:
 
 def casadi_function(controller: str, veh: Vehicle, vx_weight: float, fname: str = "online"):
     """The CasADi Function fname(m) -> (x0, p) that ecu.codegen generates into C."""
-    import casadi as ca   # build time only
+    import casadi as ca  # build time only
     m = ca.SX.sym("m", N_MEAS)
     x0, p = online_data(controller, veh, vx_weight, m, xp=CasadiOps())
     lay = L.layout(controller)

@@ -11,7 +11,7 @@ import gc
 import os
 import sys
 
-from dbc.process import RT_PRIORITY_ECU, thread_ids, set_fifo
+from dbc.process import RT_PRIORITY_ECU, set_fifo, thread_ids
 
 SWITCH_INTERVAL_S = 0.0005   # GIL hand-over bound: the scheduler thread gets the GIL within 0.5 ms
 # below the scheduler (it must preempt a solve to send the fallback on time), above the plant

@@ -26,8 +26,8 @@ the brake rate limits start from the applied torques, so the ECU and the gate me
 """
 
 import gc
-import threading
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -35,8 +35,8 @@ import numpy as np
 
 from dbc import messages
 from dbc.codec import Packer
-from dbc.process import RT_PRIORITY_ECU, emit_summary, stop_on_signals
 from dbc.limits import BRAKE_REMEET_GAP_NM, ECU_CYCLE_S, GATE_BRAKE_RELEASE_NMPS
+from dbc.process import RT_PRIORITY_ECU, emit_summary, stop_on_signals
 from dbc.reference import lane_change_reference
 from ecu import rt
 from ecu.inputs import InputMonitor

@@ -19,9 +19,18 @@ what it sent starts its own rate limits from VEH_BRAKE, one that does not is wit
 
 from collections import Counter, deque
 
-from dbc.limits import (BRAKE_REMEET_GAP_NM, BRAKE_TORQUE_MAX_NM, BRAKE_TORQUE_RATE_MAX_NMPS, ECU_CYCLE_S, GATE_ANGLE_MARGIN_RAD,
-                        GATE_BRAKE_RELEASE_NMPS, GATE_COMMAND_TIMEOUT_CYCLES, GATE_RATE_MARGIN,
-                        ROAD_WHEEL_ANGLE_MAX_RAD, ROAD_WHEEL_RATE_MAX_RADPS)
+from dbc.limits import (
+    BRAKE_REMEET_GAP_NM,
+    BRAKE_TORQUE_MAX_NM,
+    BRAKE_TORQUE_RATE_MAX_NMPS,
+    ECU_CYCLE_S,
+    GATE_ANGLE_MARGIN_RAD,
+    GATE_BRAKE_RELEASE_NMPS,
+    GATE_COMMAND_TIMEOUT_CYCLES,
+    GATE_RATE_MARGIN,
+    ROAD_WHEEL_ANGLE_MAX_RAD,
+    ROAD_WHEEL_RATE_MAX_RADPS,
+)
 from dbc.messages import Command
 
 GATE_REJECT_KINDS = ("angle_limit", "angle_rate", "brake_limit", "brake_rate", "stale", "out_of_order")

@@ -6,7 +6,6 @@ import socket
 import pytest
 
 
-
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

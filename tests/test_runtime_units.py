@@ -2,8 +2,13 @@
 
 import pytest
 
-from dbc.limits import (BRAKE_TORQUE_RATE_MAX_FRONT_NMPS, ECU_CYCLE_S, GATE_COMMAND_TIMEOUT_CYCLES,
-                        ROAD_WHEEL_ANGLE_MAX_RAD, ROAD_WHEEL_RATE_MAX_RADPS)
+from dbc.limits import (
+    BRAKE_TORQUE_RATE_MAX_FRONT_NMPS,
+    ECU_CYCLE_S,
+    GATE_COMMAND_TIMEOUT_CYCLES,
+    ROAD_WHEEL_ANGLE_MAX_RAD,
+    ROAD_WHEEL_RATE_MAX_RADPS,
+)
 from dbc.messages import Command
 from ecu.scheduler import CycleClock
 from ecu.worker import Injection

@@ -4,8 +4,22 @@ import argparse
 import sys
 
 from dbc.cli_policy import add_debug_argument, run
-from tools.commands import (analyze, bench, bus_check, campaign, dbc_report, demo, fault_campaign, faults, identify,
-                            monitor, record, solver_bench, timing_bench, vcan)
+from tools.commands import (
+    analyze,
+    bench,
+    bus_check,
+    campaign,
+    dbc_report,
+    demo,
+    fault_campaign,
+    faults,
+    identify,
+    monitor,
+    record,
+    solver_bench,
+    timing_bench,
+    vcan,
+)
 
 DESCRIPTION = """User tools of the HIL NMPC prototype.
 

@@ -75,11 +75,15 @@ def main(args) -> int:
         return 0
     collision = "COLLISION" if report["collision"] else "no collision"
     print(f"""
-{report['scenario']} with {report['controller']} on {report['bus']}: {collision}, DTC {report['dtc_m']:.3f} m, overshoot {report['overshoot_pct']:.2f} %
-  cycles {report['cycles']}, deadline misses {report['deadline_misses']}, fallback cycles {report['fallback_cycles']}, overruns {report['overruns']}
-  command period {report['period_ms_mean']:.3f} ms mean, p99 deviation {report['period_ms_p99_dev']:.3f} ms, max gap {report['period_ms_max_gap']:.2f} ms
+{report['scenario']} with {report['controller']} on {report['bus']}: {collision}, DTC {report['dtc_m']:.3f} m, \
+overshoot {report['overshoot_pct']:.2f} %
+  cycles {report['cycles']}, deadline misses {report['deadline_misses']}, fallback cycles {report['fallback_cycles']}, \
+overruns {report['overruns']}
+  command period {report['period_ms_mean']:.3f} ms mean, p99 deviation {report['period_ms_p99_dev']:.3f} ms, \
+max gap {report['period_ms_max_gap']:.2f} ms
   latency tick->command p99 {report['latency_ms_p99']:.3f} ms, input age p99 {report['input_age_ms_p99']:.2f} ms
-  solve time p50 {report['solve_ms_p50']:.3f} ms, p99 {report['solve_ms_p99']:.3f} ms, max {report['solve_ms_max']:.3f} ms (preparation + feedback); feedback after the tick p50 {report['feedback_ms_p50']:.3f} ms, p99 {report['feedback_ms_p99']:.3f} ms
+  solve time p50 {report['solve_ms_p50']:.3f} ms, p99 {report['solve_ms_p99']:.3f} ms, max {report['solve_ms_max']:.3f} ms \
+(preparation + feedback); feedback after the tick p50 {report['feedback_ms_p50']:.3f} ms, p99 {report['feedback_ms_p99']:.3f} ms
   scheduling: {report['rt']['sched']}{_faults_line(report)}
   trace {report['trace']} (candump -L), truth {report['truth']}, plots {report['plots']}/""")
     return 0

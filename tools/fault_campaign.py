@@ -178,7 +178,8 @@ def checks(rows: dict) -> list[tuple[str, bool | None, str]]:
         dev = abs(d10 - base) / base * 100
         out.append(("VEH drop 10 %: no collision, fault_cycles 0, DTC within 2 %",
                     g("veh_drop_10", "collision") is False and g("veh_drop_10", "fault_cycles") == 0 and dev <= 2.0,
-                    f"collision {g('veh_drop_10', 'collision')}, fault_cycles {g('veh_drop_10', 'fault_cycles')}, DTC {d10:.3f} vs {base:.3f} m ({dev:.1f} %)"))
+                    f"collision {g('veh_drop_10', 'collision')}, fault_cycles {g('veh_drop_10', 'fault_cycles')}, "
+                    f"DTC {d10:.3f} vs {base:.3f} m ({dev:.1f} %)"))
     cyc, fc, ov = g("veh_drop_30", "cycles"), g("veh_drop_30", "fault_cycles"), g("veh_drop_30", "overshoot_pct")
     if cyc and fc is not None and ov is not None:
         out.append(("VEH drop 30 %: no collision, fault_cycles <= 5 %, overshoot <= 5 %",

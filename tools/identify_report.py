@@ -14,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tools.plots import _save as save, plt
+from tools.plots import _save as save
+from tools.plots import plt
 
 
 def _sub(text: str, key: str, value: float, comment: str) -> str:

@@ -52,6 +52,7 @@ def path(path, x, y, yaw, y_ref, info, dtc_index=None, dtc_m=None, collision=Fal
     reference, the lead vehicle, the lanes, and the SV's outline at the DTC instant (the pass of
     its right-front corner, or the first contact), annotated with the DTC (docs/kpis.md §3)."""
     from matplotlib.patches import Polygon, Rectangle
+
     from tools.kpi import footprint_corners
     x, y, yaw = (np.asarray(v, dtype=float) for v in (x, y, yaw))
     fig, ax = plt.subplots(figsize=(11, 4))

@@ -13,7 +13,7 @@ run["scenario"] when it is a dict, else run["scenario_info"]); only when those a
 import json
 import math
 import re
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 from tools import paper
@@ -213,7 +213,7 @@ def _section_table(runs, title, columns, paper_rows, set_id, key_field, key_labe
     for prow in paper_rows:
         pv = dict(zip(columns, prow))
         key = prow[0]
-        r = _pick(runs, "planar", lambda p: p["set"] == set_id and _close(p[key_field], key, 0.5 if key_field ==
+        r = _pick(runs, "planar", lambda p, key=key: p["set"] == set_id and _close(p[key_field], key, 0.5 if key_field ==
                                                                             "wind_kmh" else 1e-3))
         if r is not None and not _is_ok(r):
             rows.append([fmt_key(key)] + ["failed"] * len(ours_keys))
@@ -230,7 +230,7 @@ def _series(runs, set_id, field, xs, key):
     for c in paper.CONTROLLERS:
         vals = []
         for x in xs:
-            r = _pick(runs, c, lambda p: p["set"] == set_id and _close(p[field], x, 0.5 if field != "mu" else 1e-3))
+            r = _pick(runs, c, lambda p, x=x: p["set"] == set_id and _close(p[field], x, 0.5 if field != "mu" else 1e-3))
             v = _value(r, key)
             vals.append(math.nan if v is None else v)
         out[paper.CONTROLLER_LABELS[c]] = (list(xs), vals)
@@ -248,7 +248,7 @@ def _section_figure(runs, out_dir, fig, set_id, field, xs, xlabel, bar, notes):
         row = [f"{x:g}"]
         for key in ("dtc_m", "overshoot_pct"):
             for c in paper.CONTROLLERS:
-                r = _pick(runs, c, lambda p: p["set"] == set_id and _close(p[field], x, 0.5 if field != "mu" else 1e-3))
+                r = _pick(runs, c, lambda p, x=x: p["set"] == set_id and _close(p[field], x, 0.5 if field != "mu" else 1e-3))
                 row.append(_cell(r, key))
         rows.append(row)
     lines += _table(header, rows) + [""]
@@ -459,7 +459,7 @@ def write_report(results: list, out_dir) -> Path:
     notes = []
     n_failed = sum(not _is_ok(r) for r in runs)
     lines = ["# HIL NMPC campaign report", "",
-             f"Generated {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}: {len(runs)} runs, "
+             f"Generated {datetime.now(UTC).strftime('%Y-%m-%d %H:%M UTC')}: {len(runs)} runs, "
              f"{len(runs) - n_failed} ok, {n_failed} failed. Reference: Chowdhri et al. 2021, Control Eng. Practice "
              "106, 104654 (https://doi.org/10.1016/j.conengprac.2020.104654, Sec. 7).", ""]
     lines += _section_nominal(runs)

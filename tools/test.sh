@@ -9,6 +9,8 @@ bash tools/setup.sh
 export PATH="$PWD/.venv/bin:$PATH"
 if [ -f tools/install_system_deps.sh ]; then bash tools/install_system_deps.sh; fi
 export OPENBLAS_NUM_THREADS=1
+# lint first: the rules are in pyproject.toml [tool.ruff]; a finding fails the run like a test
+.venv/bin/ruff check . || { echo "test.sh: ruff check found problems (see above); fix them or run: .venv/bin/ruff check --fix ."; exit 1; }
 set +e
 .venv/bin/python -m pytest "$@"
 rc=$?

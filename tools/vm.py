@@ -45,9 +45,9 @@ import subprocess
 import sys
 import tempfile
 import time
-from pathlib import Path
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Iterable, Mapping, Sequence
+from pathlib import Path
 
 __all__ = [
     "REPO_ROOT",

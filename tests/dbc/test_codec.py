@@ -4,11 +4,11 @@ import math
 
 import can
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from dbc import e2e
+from dbc import e2e, messages
 from dbc.codec import Packer, Receiver, load_contract
-from dbc import messages
 
 CONTRACT = load_contract()
 NAMES = sorted(CONTRACT.specs)

@@ -8,12 +8,11 @@ import sys
 
 import numpy as np
 import pytest
+from ecu_cases import scenario, state
 
 from dbc import limits
 from ecu import layout as L
 from ecu.controller import CONTROLLERS, Controller, check_finite
-
-from ecu_cases import scenario, state
 
 MID_MANOEUVRE = dict(vx=24.8, vy=0.15, r=0.12, psi=0.05, x=84.0, y=1.2, delta=0.02,
                      tb=(300.0, 40.0, 120.0, 10.0), ay=2.5)

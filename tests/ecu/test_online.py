@@ -5,13 +5,14 @@ pre-braking window; and the numpy implementation is what the OCP expects (spot v
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st_
+from ecu_cases import scenario, state
+from hypothesis import given, settings
+from hypothesis import strategies as st_
 
 from dbc import limits
-from ecu import layout as L, online
+from ecu import layout as L
+from ecu import online
 from ecu.controller import CONTROLLERS
-
-from ecu_cases import scenario, state
 
 finite = lambda lo, hi: st_.floats(lo, hi, allow_nan=False, allow_infinity=False)  # noqa: E731
 

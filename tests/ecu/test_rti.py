@@ -13,7 +13,6 @@ import dataclasses
 
 import numpy as np
 import pytest
-
 from ecu_cases import scenario, state
 
 
@@ -70,6 +69,7 @@ def test_feedback_on_a_newer_snapshot(controllers):
     # the cost (the reference along the horizon) is the tick's: its gradient re-evaluated with the tick's p
     np.testing.assert_allclose(c.p_tick, ctrl.parameters(newer, sc), rtol=1e-12, atol=1e-12)
     import casadi as ca
+
     from ecu.ocp import rti_functions
     prep, _, cost_gradient, _ = rti_functions("planar")
     np.testing.assert_allclose(c.grad, np.array(cost_gradient(w_lin, c.p_tick)).ravel(), rtol=1e-10, atol=1e-10)

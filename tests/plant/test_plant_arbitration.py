@@ -2,6 +2,7 @@
 each against a hand calculation from sedan.toml."""
 
 import dataclasses
+
 import pytest
 
 from dbc.limits import GRAVITY_MPS2

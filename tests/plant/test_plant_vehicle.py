@@ -178,7 +178,7 @@ def test_coasting_loses_energy_monotonically(make_sim, params):
         sim = make_sim(speed_mps=25.0, params_override=p0)
         sim.set_command(steer, (0, 0, 0, 0))
 
-        def energy():
+        def energy(sim=sim):
             return (0.5 * p0.mass_kg * (sim.vx_mps ** 2 + sim.vy_mps ** 2)
                     + 0.5 * p0.yaw_inertia_kgm2 * sim.yaw_rate_radps ** 2
                     + sum(0.5 * p0.wheel_inertia_kgm2 * w * w for w in sim.wheel_speed_radps))

@@ -1,7 +1,6 @@
 """Fixtures of the tools tests (the trace builder is in synth_trace.py)."""
 
 import pytest
-
 import synth_trace
 
 

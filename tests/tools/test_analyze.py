@@ -7,8 +7,8 @@ import math
 import can
 import numpy as np
 import pytest
-
 import synth_trace as synth_mod
+
 from dbc.reference import lane_change_reference
 from tools import kpi
 from tools.analyze import analyze, main
@@ -203,7 +203,7 @@ def test_main_json_plots_and_truth(tmp_path, capsys, synth, clean):
     truth = tmp_path / "truth.csv"
     t = synth.t_state
     cols = {"time_s": t, "ax_mps2": np.zeros_like(t), "ay_mps2": 5.0 * np.sin(t)}
-    for i, w in enumerate(("fl", "fr", "rl", "rr")):
+    for w in ("fl", "fr", "rl", "rr"):
         cols[f"fx_{w}_n"] = -200.0 * np.ones_like(t)
         cols[f"fy_{w}_n"] = 3000.0 * np.sin(t)
         cols[f"fz_{w}_n"] = 4000.0 * np.ones_like(t)

@@ -9,7 +9,6 @@ from pathlib import Path
 import pytest
 from rich.console import Console
 
-from dbc import messages
 from dbc.codec import Packer
 from plant.scenario import load_scenario
 from tools.monitor import BusView, monitor, render
