@@ -1,4 +1,4 @@
-"""One error policy for the command-line programs (`hil`, `ecu`, `plant`).
+"""One error policy and the shared options of the command-line programs (`hil`, `ecu`, `plant`).
 
 A domain error (a bus that cannot be opened, a scenario that does not exist, a broken DBC or
 trace, a file that is missing) is the user's to fix: it is printed as one line, `prog: what was
@@ -10,6 +10,13 @@ from __future__ import annotations
 
 import sys
 import traceback
+
+BUS_HELP = "socketcan:vcan0 | loopback[:PORT] | auto (vcan0 if usable, else loopback) | interface=NAME,channel=CH[,bitrate=N]"
+
+
+def add_bus_argument(parser, default: str = "auto", help_extra: str = "") -> None:
+    """The --bus option of every program that opens a bus (dbc.bus.open_bus reads the spec)."""
+    parser.add_argument("--bus", default=default, help=BUS_HELP + (f"; {help_extra}" if help_extra else ""))
 
 
 def add_debug_argument(parser) -> None:

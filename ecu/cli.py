@@ -4,7 +4,9 @@ import argparse
 import sys
 
 from dbc.bus import BUS_GIVE_UP_S
+from dbc.cli_policy import add_bus_argument, add_debug_argument, run
 from dbc.process import RT_PRIORITY_ECU
+from ecu.layout import CONTROLLERS
 from ecu.runtime import PREFETCH_LEAD_S, SEND_DEADLINE_S, SEND_SLOT_S, SPECULATE_LEAD_S
 
 DESCRIPTION = """Integrated NMPC ECU (steering + four-wheel differential braking), 35 ms cycle.
@@ -21,10 +23,13 @@ Controllers: planar (integrated NMPC, 15 states), nl-bicycle (Dugoff bicycle), l
 
 def build_parser():
     parser = argparse.ArgumentParser(prog="ecu", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_debug_argument(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     p = sub.add_parser("run", help="run the ECU on a bus")
-    p.add_argument("--bus", default="auto", help="socketcan:vcan0 | loopback[:PORT] | auto | interface=...,channel=...")
-    p.add_argument("--controller", default="planar", help="planar | nl-bicycle | lin-bicycle")
+    p.set_defaults(func=_run)
+    add_bus_argument(p)
+    p.add_argument("--controller", default="planar", choices=CONTROLLERS,
+                   help="planar: the integrated NMPC; nl-bicycle, lin-bicycle: the paper's baselines")
     p.add_argument("--lockstep", action="store_true", help="cycle on the plant's samples instead of the wall clock")
     p.add_argument("--summary", default=None, metavar="FILE", help="also write the stop summary JSON here")
     p.add_argument("--bus-give-up-s", type=float, default=BUS_GIVE_UP_S, metavar="S",
@@ -51,35 +56,50 @@ def build_parser():
     g.add_argument("--inject-count", type=int, default=0, help="inject at most this many times (0: unlimited)")
 
     p = sub.add_parser("build", help="generate and compile the solvers")
-    p.add_argument("controllers", nargs="*", default=["planar", "nl-bicycle", "lin-bicycle"])
+    p.set_defaults(func=_build)
+    p.add_argument("controllers", nargs="*", type=_controller, metavar="CONTROLLER",
+                   help=f"any of {', '.join(CONTROLLERS)} (default: all)")
     p.add_argument("--force", action="store_true", help="rebuild even if the cache is up to date")
     return parser
 
 
+def _run(args) -> int:
+    from ecu import runtime
+    return runtime.main(args)
+
+
+def _controller(name: str) -> str:
+    if name not in CONTROLLERS:
+        raise argparse.ArgumentTypeError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
+    return name
+
+
+def _build(args) -> int:
+    from ecu import codegen
+    for name in args.controllers or CONTROLLERS:
+        path = codegen.build(name, progress=True, force=args.force)
+        print(f"{name}: {path}")
+    return 0
+
+
+def _checked(func):
+    def call(args):
+        from ecu.calibration import check_calibration
+        check_calibration()          # a bad HIL_ECU_CALIBRATION is one line before anything runs
+        return func(args)
+    return call
+
+
 def main(argv=None) -> int:
-    from ecu.calibration import CalibrationError, check_calibration
-    try:
-        check_calibration()
-        return _main(argv)
-    except CalibrationError as exc:      # a bad HIL_ECU_CALIBRATION: one line, usage error
-        print(f"ecu: {exc}", file=sys.stderr)
-        return 2
-
-
-def _main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.command == "run":
-        from ecu import runtime
-        return runtime.main(args)
-    if args.command == "build":
-        from ecu import codegen
-        for name in args.controllers:
-            path = codegen.build(name, progress=True, force=args.force)
-            print(f"{name}: {path}")
-        return 0
-    parser.print_help()
-    return 2
+    if args.command is None:
+        parser.print_help()
+        return 2
+    from dbc.bus import BusSpecError
+    from ecu.calibration import CalibrationError
+    args.func = _checked(args.func)
+    return run(f"ecu {args.command}", args, (BusSpecError, CalibrationError, OSError))
 
 
 if __name__ == "__main__":

@@ -486,10 +486,7 @@ class EcuRuntime:
 
 def main(args) -> int:
     from dbc.bus import BusSpecError, ResilientBus
-    from ecu.controller import CONTROLLERS, Controller
-    if args.controller not in CONTROLLERS:
-        print(f"ecu run: unknown controller {args.controller!r}; choose one of {', '.join(CONTROLLERS)}", file=sys.stderr)
-        return 2
+    from ecu.controller import Controller  # args.controller is one of CONTROLLERS (ecu/cli.py choices)
     try:
         controller = Controller.load(args.controller, build_if_missing=True, progress=True)
     except (OSError, RuntimeError) as exc:

@@ -5,6 +5,7 @@ import json
 import sys
 
 from dbc.bus import BUS_GIVE_UP_S
+from dbc.cli_policy import add_bus_argument, add_debug_argument, run
 
 DESCRIPTION = """Vehicle plant simulator (double-track, Magic Formula tyres, hydraulic brakes).
 
@@ -16,9 +17,11 @@ DESCRIPTION = """Vehicle plant simulator (double-track, Magic Formula tyres, hyd
 
 def build_parser():
     parser = argparse.ArgumentParser(prog="plant", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_debug_argument(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     p = sub.add_parser("run", help="run a scenario on the bus")
-    p.add_argument("--bus", default="auto", help="socketcan:vcan0 | loopback[:PORT] | auto | interface=...,channel=...")
+    p.set_defaults(func=_run)
+    add_bus_argument(p)
     p.add_argument("--scenario", default="nominal", help="scenario name (`plant scenarios`) or a .toml file")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--realtime", action="store_true", help="integrate against the wall clock (default)")
@@ -37,35 +40,47 @@ def build_parser():
     p.add_argument("--silence-at", type=float, default=None, metavar="S", help="test hook: stop publishing at sim time S")
     p.add_argument("--silence-for", type=float, default=0.0, metavar="S", help="test hook: ... for S seconds")
 
-    sub.add_parser("scenarios", help="list the scenarios")
+    sub.add_parser("scenarios", help="list the scenarios").set_defaults(func=_scenarios)
 
     p = sub.add_parser("bench", help="model speed in lockstep on one core")
-    p.add_argument("--scenario", default="nominal")
+    p.set_defaults(func=_bench)
+    p.add_argument("--scenario", default="nominal", help="scenario name (`plant scenarios`) or a .toml file")
     p.add_argument("--json", action="store_true")
     return parser
+
+
+def _run(args) -> int:
+    from plant import process
+    return process.main(args)
+
+
+def _scenarios(args) -> int:
+    from plant.scenario import list_scenarios, load_scenario
+    print(f"{'name':<14}{'set':>4}{'km/h':>7}{'mu':>6}{'wind km/h':>10}{'C2':>6}{'pre-brake m/s^2':>16}  description")
+    for name in list_scenarios():
+        sc = load_scenario(name)
+        print(f"{name:<14}{sc.set_id:>4}{sc.speed_set_mps * 3.6:>7.0f}{sc.mu:>6.2f}{sc.wind_speed_mps * 3.6:>10.0f}"
+              f"{sc.c2_mps2:>6.1f}{sc.prebrake_decel_mps2:>16.2f}  {sc.description}")
+    return 0
+
+
+def _bench(args) -> int:
+    from plant.bench import run_bench
+    result = run_bench(args.scenario)
+    print(json.dumps(result) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
+    return 0
 
 
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.command == "run":
-        from plant import process
-        return process.main(args)
-    if args.command == "scenarios":
-        from plant.scenario import list_scenarios, load_scenario
-        print(f"{'name':<14}{'set':>4}{'km/h':>7}{'mu':>6}{'wind km/h':>10}{'C2':>6}{'pre-brake m/s^2':>16}  description")
-        for name in list_scenarios():
-            sc = load_scenario(name)
-            print(f"{name:<14}{sc.set_id:>4}{sc.speed_set_mps * 3.6:>7.0f}{sc.mu:>6.2f}{sc.wind_speed_mps * 3.6:>10.0f}"
-                  f"{sc.c2_mps2:>6.1f}{sc.prebrake_decel_mps2:>16.2f}  {sc.description}")
-        return 0
-    if args.command == "bench":
-        from plant.bench import run_bench
-        result = run_bench(args.scenario)
-        print(json.dumps(result) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
-        return 0
-    parser.print_help()
-    return 2
+    if args.command is None:
+        parser.print_help()
+        return 2
+    from dbc.bus import BusSpecError
+    from plant.params import ParamsError
+    from plant.scenario import ScenarioError
+    return run(f"plant {args.command}", args, (BusSpecError, ScenarioError, ParamsError, OSError))
 
 
 if __name__ == "__main__":

@@ -1,12 +1,7 @@
 """Arguments several subcommands share."""
 
+from dbc.cli_policy import add_bus_argument  # noqa: F401  (re-exported for the command modules)
 from ecu.layout import CONTROLLERS
-
-
-def add_bus_argument(parser, default: str = "auto", help_extra: str = "") -> None:
-    parser.add_argument("--bus", default=default,
-                        help="socketcan:vcan0 | loopback[:PORT] | auto (vcan0 if usable, else loopback) | "
-                             "interface=NAME,channel=CH[,bitrate=N]" + (f"; {help_extra}" if help_extra else ""))
 
 
 def add_controller_argument(parser, default: str = "planar") -> None:
