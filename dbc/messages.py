@@ -22,6 +22,13 @@ COMMAND_MESSAGES = ("ECU_BRAKE_CMD", "ECU_STEER_CMD")   # the steer frame comple
 ECU_TELEMETRY_MESSAGES = ("ECU_STATUS", "ECU_COUNTERS", "ECU_TIMING", "ECU_REF")
 ECU_MODES = ("INIT", "ACTIVE", "FALLBACK", "FAULT")
 SOLVER_STATUS = ("OK", "MAX_ITER", "QP_FAIL", "NON_FINITE", "INFEASIBLE", "NOT_RUN", "TIMEOUT", "INJECTED_FAIL")
+PLANT_STATUS_MESSAGE = "PLANT_STATUS"
+PLANT_STATES = ("WAITING", "RUNNING", "ENDED")      # PLANT_STATUS.plant_state
+PLANT_END_REPEATS = 3                                 # ENDED goes out this many times, 10 ms apart (one may be lost)
+
+
+def plant_status_frame(packer: Packer, state: str):
+    return packer.pack(PLANT_STATUS_MESSAGE, {"plant_state": PLANT_STATES.index(state)})
 
 _SCENARIO_SIGNALS = {   # ScenarioInfo field -> (message, signal)
     "scenario_id": ("SCN_INFO", "scenario_id"), "set_id": ("SCN_INFO", "set_id"),

@@ -34,7 +34,10 @@ def build_parser():
     p.add_argument("--summary", default=None, metavar="FILE", help="also write the stop summary JSON here")
     p.add_argument("--bus-give-up-s", type=float, default=BUS_GIVE_UP_S, metavar="S",
                    help="a failed bus is reopened with backoff for S seconds, then the ECU stops (summary, rc 1)")
-    p.add_argument("--cycles", type=int, default=None, help="stop after this many cycles (default: until SIGINT/SIGTERM)")
+    p.add_argument("--cycles", type=int, default=None,
+                   help="stop after this many cycles (default: when the plant announces the end, or SIGINT/SIGTERM)")
+    p.add_argument("--stay-after-end", action="store_true",
+                   help="keep running when the plant announces the end of its scenario (several scenarios in a row)")
     p.add_argument("--send-deadline-ms", type=float, default=SEND_DEADLINE_S * 1e3, help="new solution due this long after the tick")
     p.add_argument("--send-slot-ms", type=float, default=SEND_SLOT_S * 1e3,
                    help="a solution ready earlier is sent at tick + this (fixed output instant); 0: at once")

@@ -17,7 +17,8 @@ class InputMonitor:
     def __init__(self, bus, clock=time.monotonic):
         self.bus = bus
         self.clock = clock
-        self.receiver = Receiver(accept=messages.STATE_MESSAGES + messages.SCENARIO_MESSAGES, clock=clock)
+        self.receiver = Receiver(accept=messages.STATE_MESSAGES + messages.SCENARIO_MESSAGES
+                                 + (messages.PLANT_STATUS_MESSAGE,), clock=clock)
         period_s = load_contract().spec("VEH_TIME").cycle_time_s
         self._states = messages.tolerant_state_assembler(period_s)
         self._scenarios = messages.scenario_assembler()
@@ -27,6 +28,7 @@ class InputMonitor:
         self.state_rx_s = None       # monotonic time its last frame arrived
         self.scenario = None         # latest ScenarioInfo
         self.snapshots = 0
+        self.plant_state = None      # PLANT_STATUS (dbc.messages.PLANT_STATES); ENDED: the scenario is over
         self.error = None            # why the receive thread ended, if it did on its own
         self._stop = False
         self._thread = threading.Thread(target=self._run, name="ecu-rx", daemon=True)
@@ -59,6 +61,11 @@ class InputMonitor:
             if accepted is None:
                 continue
             name, values, counter = accepted
+            if name == messages.PLANT_STATUS_MESSAGE:
+                with self._new_state:
+                    self.plant_state = messages.PLANT_STATES[min(int(values["plant_state"]), len(messages.PLANT_STATES) - 1)]
+                    self._new_state.notify_all()     # a lockstep ECU waiting for a sample learns of the end at once
+                continue
             state = self._states.feed(name, values, counter, now)
             if state is not None:
                 with self._new_state:

@@ -115,7 +115,7 @@ def _pct(values, q):
 class EcuRuntime:
     def __init__(self, bus, controller, lockstep=False, injection=None, send_deadline_s=SEND_DEADLINE_S, send_slot_s=SEND_SLOT_S,
                  prefetch_lead_s=PREFETCH_LEAD_S, speculate_lead_s=SPECULATE_LEAD_S,
-                 stale_s=STATE_STALE_S, max_cycles=None, time_dilation=1.0):
+                 stale_s=STATE_STALE_S, max_cycles=None, time_dilation=1.0, stay_after_end=False):
         self.bus = bus
         self.controller = controller
         self.lockstep = lockstep
@@ -152,6 +152,8 @@ class EcuRuntime:
         self.last_outcome = None
         self.errors = []
         self.stop_reason = None          # why the run ended on its own (None: signal, cycle count or lockstep end)
+        self.scenario_ended = False      # the plant announced the end (PLANT_STATUS ENDED): a clean end
+        self.stay_after_end = stay_after_end
         self.fault_cause = None          # the latest reason for FAULT other than stale inputs
         self.remeets = 0                 # cycles whose rate limits started from VEH_BRAKE
 
@@ -212,7 +214,14 @@ class EcuRuntime:
         return self.inputs.error
 
     def _check_stop(self, now_s: float) -> bool:
-        """The run ends on its own when the bus is given up or the plant has gone (real time)."""
+        """The run ends on its own when the plant announces the end of the scenario (a clean end,
+        unless stay_after_end), or with a stop_reason when the bus is given up or the plant has
+        gone silent (real time)."""
+        if self.inputs.plant_state == "ENDED" and not self.stay_after_end and self.had_valid_inputs:
+            if not self.scenario_ended:
+                print("ecu: the plant announced the end of the scenario; stopping", file=sys.stderr, flush=True)
+            self.scenario_ended = True
+            return True
         if getattr(self.bus, "gave_up", False):
             self.stop_reason = f"bus {self.bus.spec} given up after {self.bus.give_up_s:.1f} s ({self.bus.cause})"
         elif not self.lockstep and self.had_valid_inputs and not getattr(self.bus, "down", False):
@@ -462,7 +471,7 @@ class EcuRuntime:
             "stale_input_cycles": c.stale_input_cycles, "rejected_frames": self.inputs.rejected_frames,
             "rx": self.inputs.receiver.stats(), "snapshots": self.inputs.snapshots,
             "samples": self.inputs.assembly_stats(), "remeet_cycles": self.remeets,
-            "stop_reason": self.stop_reason, "fault_cause": self.fault_cause,
+            "stop_reason": self.stop_reason, "fault_cause": self.fault_cause, "scenario_ended": self.scenario_ended,
             "bus": self.bus.status() if hasattr(self.bus, "status") else None,
             "injected_delays": self.worker.injection.delays_done, "injected_failures": self.worker.injection.failures_done,
             "period_ms_mean": round(float(np.mean(periods)) * 1e3, 4) if len(periods) else None,
@@ -505,7 +514,7 @@ def main(args) -> int:
                          send_deadline_s=args.send_deadline_ms / 1e3, send_slot_s=args.send_slot_ms / 1e3,
                          prefetch_lead_s=args.prefetch_lead_ms / 1e3, speculate_lead_s=args.speculate_lead_ms / 1e3,
                          max_cycles=args.cycles,
-                         time_dilation=args.time_dilation)
+                         time_dilation=args.time_dilation, stay_after_end=args.stay_after_end)
 
     stop_on_signals(runtime)
     print(f"ecu: {args.controller} on {args.bus} ({'lockstep' if args.lockstep else 'real time, 35 ms'})",

@@ -57,6 +57,7 @@ class PlantProcess:
         self._inbox_ready = threading.Condition()
         self._ecu_seen = threading.Event()
         self.stop_requested = False
+        self.plant_state = "WAITING"      # PLANT_STATUS: WAITING -> RUNNING -> ENDED (dbc.messages.PLANT_STATES)
         self.frames_sent = 0
         self.samples = 0              # state samples published (their alive counter is samples % 16)
         self.announcements = 0        # scenario announcements published
@@ -129,7 +130,22 @@ class PlantProcess:
         if self._silent():
             return
         self._send(messages.scenario_frames(self.packer, self.info, self.announcements % 16))
+        self._send([messages.plant_status_frame(self.packer, self.plant_state)])
         self.announcements += 1
+
+    def _set_plant_state(self, state: str):
+        if state != self.plant_state:
+            self.plant_state = state
+            if not self._silent():
+                self._send([messages.plant_status_frame(self.packer, state)])    # a change goes out at once
+
+    def announce_end(self):
+        """The scenario reached its duration: ENDED on the bus, a few times (one may be lost), so the
+        ECU stops cleanly instead of cycling in FAULT until it is killed."""
+        self.plant_state = "ENDED"
+        for _ in range(messages.PLANT_END_REPEATS):
+            self._send([messages.plant_status_frame(self.packer, "ENDED")])
+            time.sleep(STATE_PERIOD_S * self.time_dilation)
 
     # --- simulation side ------------------------------------------------------------------------
     def _offer(self, command, now_s, received_at_s, received_monotonic):
@@ -175,6 +191,7 @@ class PlantProcess:
             self._ecu_seen.wait(STATE_PERIOD_S * self.time_dilation)
         print(f"plant: scenario starts ({'ECU seen' if self._ecu_seen.is_set() else 'no ECU status yet'})",
               file=sys.stderr, flush=True)
+        self._set_plant_state("RUNNING")
         sim_steps_per_tick = TICK_S / self.sim.dt_s
         dil = self.time_dilation
         tick_wall = TICK_S * dil
@@ -240,6 +257,7 @@ class PlantProcess:
                     self.publish_state()
                 continue
             last_progress = time.monotonic()
+            self._set_plant_state("RUNNING")
             command, received_at = item
             self._offer(command, self.sim.time_s, self.sim.time_s, received_at)
             self._apply_gate()
@@ -258,6 +276,8 @@ class PlantProcess:
         wall0, cpu0 = time.monotonic(), time.process_time()
         try:
             (self.run_lockstep if self.lockstep else self.run_realtime)()
+            if self.error is None and not self.stop_requested and self.sim.time_s >= self.scenario.duration_s - 1e-9:
+                self.announce_end()
         except TimeoutError as exc:
             self.error = str(exc)
         finally:
@@ -274,7 +294,7 @@ class PlantProcess:
                 "wall_time_s": round(wall, 3), "cpu_time_s": round(time.process_time() - cpu0, 3),
                 "realtime_factor": round(self.sim.time_s / wall, 2) if wall > 0 else None,
                 "overruns": self.overruns, "max_lateness_ms": round(self.max_lateness_s * 1e3, 3),
-                "samples_published": self.samples, "frames_sent": self.frames_sent, "send_errors": self.send_errors,
+                "samples_published": self.samples, "frames_sent": self.frames_sent, "plant_state": self.plant_state, "send_errors": self.send_errors,
                 "gate": self.gate.stats(), "rx": self.receiver.stats(), "commands": self.commands.stats(),
                 "sched": self.sched, "error": self.error, "t0_monotonic": self.t0_monotonic,
                 "gate_accepts": self.accept_log, "truth_rows": self.truth.rows_written if self.truth else None,

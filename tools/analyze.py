@@ -93,7 +93,7 @@ def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s
         "bus_load_pct": 100.0 * decoded.frame_bits / duration / BITRATE if duration > 0 else None,
         "state_samples": 0 if st is None else int(st["t"].size),
         "scenario": asdict(info) if info else None,
-        "cycles": timing["cycles"],
+        "cycles": timing["cycles"], "tail_cycles": timing["tail_cycles"], "tail_fault_cycles": timing["tail_fault_cycles"],
         "deadline_misses": timing["deadline_misses"], "fallback_cycles": timing["fallback_cycles"],
         "period_ms_mean": timing["period_ms_mean"], "period_ms_std": timing["period_ms_std"],
         "period_ms_p99_dev": timing["period_ms_p99_dev"], "period_ms_max_gap": timing["period_ms_max_gap"],

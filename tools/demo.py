@@ -55,7 +55,8 @@ def demo(bus="auto", scenario="nominal", controller="planar", out_dir="out/demo"
         "dtc_m": analysis.get("dtc_m"), "collision": analysis.get("collision"),
         "overshoot_pct": analysis.get("overshoot_pct"), "y_rms_m": analysis.get("y_rms_m"),
         "settling_s": analysis.get("settling_s"), "rise_s": analysis.get("rise_s"),
-        "bad_frames": analysis.get("bad_frames"), "plant_overruns": run["plant"]["overruns"],
+        "bad_frames": analysis.get("bad_frames"), "tail_fault_cycles": analysis.get("tail_fault_cycles"),
+        "ecu_stopped_at_scenario_end": bool(ecu.get("scenario_ended")), "plant_overruns": run["plant"]["overruns"],
         "gate_rejected": run["plant"]["gate"]["rejected_total"], "gate_timeouts": run["plant"]["gate"]["timeouts"],
         "fault_cycles": ecu["fault_cycles"], "faults": faults,
         "faults_done": (run["gateway"] or {}).get("faults_total") if faults is not None else None, "rt": ecu["rt"],
@@ -78,7 +79,8 @@ def main(args) -> int:
 {report['scenario']} with {report['controller']} on {report['bus']}: {collision}, DTC {report['dtc_m']:.3f} m, \
 overshoot {report['overshoot_pct']:.2f} %
   cycles {report['cycles']}, deadline misses {report['deadline_misses']}, fallback cycles {report['fallback_cycles']}, \
-overruns {report['overruns']}
+overruns {report['overruns']}, FAULT cycles after the plant's end {report['tail_fault_cycles']} \
+(the ECU {'stopped at' if report['ecu_stopped_at_scenario_end'] else 'did not see'} the end of the scenario)
   command period {report['period_ms_mean']:.3f} ms mean, p99 deviation {report['period_ms_p99_dev']:.3f} ms, \
 max gap {report['period_ms_max_gap']:.2f} ms
   latency tick->command p99 {report['latency_ms_p99']:.3f} ms, input age p99 {report['input_age_ms_p99']:.2f} ms

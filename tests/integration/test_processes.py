@@ -94,3 +94,33 @@ def test_ecu_memory_does_not_grow_over_a_long_run(tmp_path):
     # after the first samples (allocator pools warm up), resident memory stays flat: 0.5 MB over
     # the last ~650 cycles; a leak of one plan copy per cycle (N x 5 doubles = 1.2 kB) would exceed it
     assert rss[-1] - rss[2] < 0.5, rss
+
+
+def test_the_plant_announces_the_end_and_the_ecu_stops_by_itself_with_no_fault_tail(tmp_path):
+    from tools.analyze import analyze
+    scenario = _short_scenario(tmp_path, "ends", duration_s=3.0)
+    run = run_session("loopback", scenario, "planar", tmp_path / "run", lockstep=True, truth=False)
+    assert run["plant"]["plant_state"] == "ENDED"
+    assert run["ecu"]["scenario_ended"] is True and run["ecu"]["stop_reason"] is None
+    assert run["ecu"]["final_mode"] == "ACTIVE" and run["ecu"]["fault_cycles"] == 0
+    frames = [m for m in can.LogReader(run["trace"]) if m.arbitration_id == 0x404]
+    rx, states = Receiver(), []
+    for m in frames:
+        accepted = rx.feed(m, now=m.timestamp)
+        states.append(messages.PLANT_STATES[int(accepted[1]["plant_state"])])
+    assert states[0] in ("WAITING", "RUNNING") and states[-messages.PLANT_END_REPEATS:] == ["ENDED"] * messages.PLANT_END_REPEATS
+    result = analyze(run["trace"])
+    assert result["tail_fault_cycles"] == 0 and result["tail_cycles"] == 0
+    assert result["timing"]["mode_counts"] == {"ACTIVE": result["cycles"]}
+
+
+def test_a_fault_tail_after_the_plant_has_stopped_is_counted_apart_from_the_statistics(tmp_path):
+    # real time, and an ECU told to stay after the end: it cycles in FAULT until it is stopped
+    from tools.analyze import analyze
+    scenario = _short_scenario(tmp_path, "tail", duration_s=2.0)
+    run = run_session("loopback", scenario, "planar", tmp_path / "run", lockstep=False, truth=False,
+                      ecu_args=["--stay-after-end"], ecu_exit_wait_s=1.0)
+    result = analyze(run["trace"])
+    assert result["tail_cycles"] >= 5 and result["tail_fault_cycles"] >= 3, result["timing"]
+    assert "FAULT" not in result["timing"]["mode_counts"]           # the run's statistics stop at the plant's end
+    assert result["input_age_ms_p99"] < 35.0 and result["latency_ms_p99"] < 35.0

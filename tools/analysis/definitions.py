@@ -22,6 +22,8 @@ DEFINITIONS = {
     "latency_ms_*": "command (ECU_STEER_CMD completing a command pair) minus the latest complete state sample before it",
     "deadline_misses/fallback_cycles": "sum of the increments of the ECU_COUNTERS counters over the trace "
                                        "(= last - first while they do not saturate)",
+    "tail_cycles/tail_fault_cycles": "ECU cycles (and FAULT cycles among them) more than one cycle after the plant's last "
+                                     "state sample: counted apart, left out of every timing statistic and count",
     "jitter_ms_p99": "per message, p99 |period - DBC cycle time|",
     "bus_load_pct": "frames x worst-case stuffed bits (tools.dbc_report.frame_bits_worst_case) / duration / 500 kbit/s",
 }

@@ -32,7 +32,9 @@ def format_summary(r: dict) -> str:
                      f"{fmt(m['jitter_ms_std'], '.2f'):>8}{fmt(m['jitter_ms_p99'], '.2f'):>8}"
                      f"{fmt(m['max_gap_ms'], '.1f'):>8}{fmt(m['bus_load_pct'], '.2f'):>8}")
     tm = r["timing"]
-    lines += ["", f"ECU: {r['cycles']} cycles, modes {tm['mode_counts'] or '-'}, solver {tm['solver_status_counts'] or '-'}",
+    tail = (f"; after the plant's end {r['tail_cycles']} more cycles ({r['tail_fault_cycles']} FAULT), "
+            "left out of the statistics" if r.get("tail_cycles") else "")
+    lines += ["", f"ECU: {r['cycles']} cycles{tail}, modes {tm['mode_counts'] or '-'}, solver {tm['solver_status_counts'] or '-'}",
               f"  command period mean {fmt(r['period_ms_mean'])} ms, p99 |dev from 35| {fmt(r['period_ms_p99_dev'])} ms, "
               f"max gap {fmt(r['period_ms_max_gap'])} ms (warm-up {tm['warmup_s']:g} s discarded)",
               f"  deadline misses {fmt(r['deadline_misses'], 'd')}, fallback cycles {fmt(r['fallback_cycles'], 'd')}, "

@@ -56,20 +56,31 @@ def _increments(values) -> int:
     return int(np.sum(np.clip(np.diff(v), 0, None))) if v.size >= 2 else 0
 
 
+TAIL_MARGIN_S = limits.ECU_CYCLE_S    # an ECU cycle after the plant's last state sample still belongs to the run
+
+
 def ecu_timing(decoded, warmup_s: float) -> dict:
+    """The ECU's timing over the run: from the first command (plus warmup_s) to one cycle after the
+    plant's last state sample. What the ECU sent after that (a tail of FAULT cycles once the plant
+    has stopped, from an ECU that was not told of the end) is counted apart, never in the statistics:
+    its latency and input age only measure how long ago the plant stopped."""
     steer_t = np.asarray(decoded.frame_times.get("ECU_STEER_CMD", []), dtype=float)
     t_start = steer_t[0] + warmup_s if steer_t.size else 0.0
+    st = np.asarray([t for t, _ in decoded.states], dtype=float)
+    t_end = float(st.max()) + TAIL_MARGIN_S if st.size else float("inf")
     nominal_ms = limits.ECU_CYCLE_S * 1000.0
-    kept = steer_t[steer_t >= t_start] if steer_t.size else steer_t
+    kept = steer_t[(steer_t >= t_start) & (steer_t <= t_end)] if steer_t.size else steer_t
     periods = np.diff(kept) * 1000.0
+    tail = [(t, v) for t, v in decoded.status if t > t_end]
     out = {"warmup_s": warmup_s, "command_frames": int(steer_t.size), "periods_ms": periods,
+           "tail_cycles": len(tail),
+           "tail_fault_cycles": sum(1 for _, v in tail if int(v["ecu_mode"]) == ECU_MODES.index("FAULT")),
            "period_ms_mean": float(periods.mean()) if periods.size else None,
            "period_ms_std": float(periods.std()) if periods.size else None,
            "period_ms_p99_dev": pct(np.abs(periods - nominal_ms), 99),
            "period_ms_max_gap": float(periods.max()) if periods.size else None}
     # state -> command latency
-    st = np.asarray([t for t, _ in decoded.states], dtype=float)
-    ct = np.asarray([t for t, _ in decoded.commands if t >= t_start], dtype=float)
+    ct = np.asarray([t for t, _ in decoded.commands if t_start <= t <= t_end], dtype=float)
     lat = np.array([])
     if st.size and ct.size:
         idx = np.searchsorted(st, ct, side="right") - 1
@@ -77,25 +88,25 @@ def ecu_timing(decoded, warmup_s: float) -> dict:
         lat = (ct[ok] - st[idx[ok]]) * 1000.0
     out["latency_ms"] = stat(lat)
     # ECU-reported
-    status = [(t, v) for t, v in decoded.status]
+    status = [(t, v) for t, v in decoded.status if t <= t_end]          # the run, without the tail
     status_kept = [(t, v) for t, v in status if t >= t_start]
     solve = np.asarray([v["solve_time"] for _, v in status_kept], dtype=float)
     out["solve_ms"] = stat(solve, 1000.0)
     out["qp_iterations"] = stat([v["qp_iterations"] for _, v in status_kept])
     out["sqp_iterations"] = stat([v["sqp_iterations"] for _, v in status_kept])
-    timing_kept = [v for t, v in decoded.timing if t >= t_start]
+    timing_run = [(t, v) for t, v in decoded.timing if t <= t_end]
+    timing_kept = [v for t, v in timing_run if t >= t_start]
     out["cycle_latency_ms"] = stat([v["cycle_latency"] for v in timing_kept], 1000.0)
     out["input_age_ms"] = stat([v["input_age"] for v in timing_kept], 1000.0)
     out["wakeup_lateness_ms"] = stat([v["wakeup_lateness"] for v in timing_kept], 1000.0)
     out["max_lateness_ms"] = (decoded.timing[-1][1]["max_lateness"] * 1000.0) if decoded.timing else None
-    # counters and modes over the whole trace
-    counters = [v for _, v in decoded.counters]
+    # counters and modes over the whole run (the tail apart)
+    counters = [v for t, v in decoded.counters if t <= t_end]
     for key, signal in (("deadline_misses", "deadline_miss_count"), ("overruns", "overrun_count"),
                         ("fallback_cycles", "fallback_cycle_count"), ("stale_inputs", "stale_input_count"),
                         ("rejected_frames", "rejected_frame_count")):
         out[key] = _increments([v[signal] for v in counters]) if counters else None
-    out["solver_failures"] = _increments([v["solver_failure_count"] for _, v in decoded.timing]) \
-        if decoded.timing else None
+    out["solver_failures"] = _increments([v["solver_failure_count"] for _, v in timing_run]) if timing_run else None
     modes = Counter(int(v["ecu_mode"]) for _, v in status)
     out["mode_counts"] = {ECU_MODES[m] if m < len(ECU_MODES) else str(m): n for m, n in sorted(modes.items())}
     sstat = Counter(int(v["solver_status"]) for _, v in status)
