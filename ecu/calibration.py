@@ -122,13 +122,85 @@ class Tuning:
     build: dict
 
 
+# The schema of the two files: section -> {key: type}. Unknown, missing and non-finite keys are
+# refused in one line, as the plant's parameter file is (plant/params).
+_VEHICLE_SCHEMA = {
+    "mass": {"mass_kg": float, "yaw_inertia_kgm2": float},
+    "geometry": {k: float for k in ("cg_to_front_axle_m", "cg_to_rear_axle_m", "track_front_m", "track_rear_m",
+                                    "cg_height_m", "roll_centre_height_front_m", "roll_centre_height_rear_m",
+                                    "roll_stiffness_front_nmprad", "roll_stiffness_rear_nmprad",
+                                    "wheel_effective_radius_m", "half_width_m", "front_overhang_m")},
+    "tyre": {k: float for k in ("cornering_stiffness_front_npr", "cornering_stiffness_rear_npr",
+                                "longitudinal_stiffness_n", "dugoff_e_r_spm")},
+    "brake": {k: float for k in ("lag_front_s", "lag_rear_s", "ibd_epsilon_nm")},
+    "friction": {"usable_lateral": float, "usable_longitudinal": float},
+}
+_VEHICLE_OPTIONAL = {"friction"}     # without it: the friction the model assumes, mu g
+_TUNING_SCHEMA = {
+    "weights": {k: float for k in ("y", "psi", "yaw_rate", "road_wheel_angle", "vy", "brake_torque_act",
+                                   "brake_torque_cal", "brake_torque_l1", "road_wheel_rate", "brake_torque_rate",
+                                   "terminal_scale", "terminal_y", "vx_prebrake")},
+    "soft": {"l1": float, "l2": float},
+    "solver": {"hpipm_mode": str, "hpipm_iter_max": int, "hpipm_mu0": float, "hpipm_tol": float,
+               "integrator_substeps": int, "expand": bool},
+    "build": {"cc": str, "cflags": list, "blasfeo": str},
+}
+
+
+def _checked_sections(path: Path, schema: dict, optional: set = frozenset(), top_level: dict | None = None) -> dict:
+    """The file's sections as {section: {key: value}}, every key known, present, of its type and,
+    for numbers, finite; else CalibrationError naming the file, the key and what to do."""
+    path = Path(path)
+    try:
+        d = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise CalibrationError(f"{path}: no such file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise CalibrationError(f"{path}: not valid TOML ({exc})") from None
+    top_level = top_level or {}
+    unknown = sorted(set(d) - set(schema) - set(top_level))
+    if unknown:
+        raise CalibrationError(f"{path}: unknown section or key {', '.join(unknown)}; known: {', '.join(list(schema) + list(top_level))}")
+    out = {}
+    for section, keys in schema.items():
+        if section not in d:
+            if section in optional:
+                continue
+            raise CalibrationError(f"{path}: missing section [{section}] (keys {', '.join(keys)})")
+        values = d[section]
+        extra = sorted(set(values) - set(keys))
+        missing = [k for k in keys if k not in values]
+        if extra:
+            raise CalibrationError(f"{path}: [{section}] has unknown key(s) {', '.join(extra)}; known: {', '.join(keys)}")
+        if missing:
+            raise CalibrationError(f"{path}: [{section}] lacks {', '.join(missing)}")
+        for key, kind in keys.items():
+            value = values[key]
+            if kind is float and isinstance(value, int) and not isinstance(value, bool):
+                value = float(value)
+            if kind is int and isinstance(value, float) and value.is_integer():
+                value = int(value)
+            if not isinstance(value, kind) or (kind in (int, float) and isinstance(value, bool)):
+                raise CalibrationError(f"{path}: [{section}] {key} = {value!r} is not a {kind.__name__}")
+            if kind is float and not math.isfinite(value):
+                raise CalibrationError(f"{path}: [{section}] {key} = {value!r} is not finite")
+            values[key] = value
+        out[section] = values
+    for key, kind in top_level.items():
+        if key in d and not isinstance(d[key], kind):
+            raise CalibrationError(f"{path}: {key} = {d[key]!r} is not a {kind.__name__}")
+        out[key] = d.get(key)
+    return out
+
+
 def load_vehicle(path: Path | None = None) -> Vehicle:
     if path is None:
         check_calibration()
         path = VEHICLE_FILE
-    d = tomllib.loads(Path(path).read_text())
+    d = _checked_sections(path, _VEHICLE_SCHEMA, _VEHICLE_OPTIONAL, top_level={"name": str})
     m, g, t, b = d["mass"], d["geometry"], d["tyre"], d["brake"]
-    veh = Vehicle(
+    friction = d.get("friction", {})
+    return Vehicle(
         mass_kg=m["mass_kg"], yaw_inertia_kgm2=m["yaw_inertia_kgm2"],
         lf_m=g["cg_to_front_axle_m"], lr_m=g["cg_to_rear_axle_m"],
         track_front_m=g["track_front_m"], track_rear_m=g["track_rear_m"],
@@ -144,17 +216,13 @@ def load_vehicle(path: Path | None = None) -> Vehicle:
         c_kappa_n=t["longitudinal_stiffness_n"], dugoff_e_r_spm=t["dugoff_e_r_spm"],
         brake_lag_front_s=b["lag_front_s"], brake_lag_rear_s=b["lag_rear_s"],
         ibd_epsilon_nm=b["ibd_epsilon_nm"],
-        friction_usable_lateral=float(d.get("friction", {}).get("usable_lateral", 1.0)),
-        friction_usable_longitudinal=float(d.get("friction", {}).get("usable_longitudinal", 1.0)),
-        name=str(d.get("name", Path(path).stem)),
+        friction_usable_lateral=friction.get("usable_lateral", 1.0),
+        friction_usable_longitudinal=friction.get("usable_longitudinal", 1.0),
+        name=d["name"] or Path(path).stem,
     )
-    for k, v in veh.__dict__.items():
-        if k != "name" and not math.isfinite(v):
-            raise ValueError(f"{path}: {k} is not finite")
-    return veh
 
 
 def load_tuning(path: Path = CONTROLLER_FILE) -> Tuning:
-    d = tomllib.loads(Path(path).read_text())
-    return Tuning(weights=dict(d["weights"]), soft_l1=float(d["soft"]["l1"]),
-                  soft_l2=float(d["soft"]["l2"]), solver=dict(d["solver"]), build=dict(d["build"]))
+    d = _checked_sections(path, _TUNING_SCHEMA)
+    return Tuning(weights=dict(d["weights"]), soft_l1=d["soft"]["l1"], soft_l2=d["soft"]["l2"],
+                  solver=dict(d["solver"]), build=dict(d["build"]))
