@@ -1,16 +1,17 @@
-"""`hil campaign`: the paper's scenario sets x controllers, each run real processes on a
-bus of its own (lockstep by default), several in parallel; resumable; report beside the paper."""
+"""`hil campaign`: the paper's scenario sets x controllers on the Dask engine (tools.engine),
+each run real processes on a bus of its own (lockstep by default); rows go to the Parquet
+table as runs finish (tools.table), so a stopped campaign resumes; report beside the paper.
+
+`run_specs` is the shared core of campaign, sweep and montecarlo: specs in, rows out."""
 
 import json
 import sys
 import time
-import traceback
-from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
-from tqdm import tqdm
-
 SETS = {"1": 1, "2": 2, "3": 3, "4": 4, "prebrake": 5}
+CONTROLLERS_DEFAULT = "planar,nl-bicycle,lin-bicycle"
+TRACE_FILES = ("trace.log", "truth.csv")
 
 
 def scenarios_for(set_arg: str) -> list[str]:
@@ -24,75 +25,125 @@ def scenarios_for(set_arg: str) -> list[str]:
     return [name for name in list_scenarios() if load_scenario(name).set_id in wanted]
 
 
-def run_one(scenario: str, controller: str, run_dir: Path, lockstep: bool) -> dict:
-    from tools.analyze import analyze
-    from tools.session import free_port, run_session
-    t0 = time.monotonic()
-    try:
-        run = run_session(f"loopback:{free_port()}", scenario, controller, run_dir, lockstep=lockstep,
-                          plant_timeout_s=300.0)
-        if run["plant"] is None or run["plant"].get("error") or run["ecu"] is None:
-            raise RuntimeError((run["plant"] or {}).get("error") or f"run incomplete; logs in {run_dir}")
-        kpis = analyze(run["trace"], truth_path=run["truth"])   # per-run plots: `hil analyze RUN/trace.log --plots`
-        ecu = run["ecu"]
-        scen = kpis.get("scenario") or {}
-        result = {**{k: v for k, v in kpis.items() if not isinstance(v, (dict, list))},
-                  "scenario": Path(scenario).stem, "controller": controller, "set": scen.get("set_id"), "scenario_info": scen,
-                  "deadline_misses": ecu["deadline_misses"], "solver_failures": ecu["solver_failures"],
-                  "fallback_cycles": ecu["fallback_cycles"], "solve_ms_p50": ecu["solve_ms_p50"],
-                  "solve_ms_p99": ecu["solve_ms_p99"], "solve_ms_max": ecu["solve_ms_max"],
-                  "gate_rejected": run["plant"]["gate"]["rejected_total"], "ok": True}
-    except Exception as exc:   # a failed run is a row in the table, not the end of the campaign
-        result = {"scenario": Path(scenario).stem, "controller": controller, "ok": False,
-                  "error": f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}",
-                  "traceback": traceback.format_exc(limit=3)}
-    result["wall_s"] = round(time.monotonic() - t0, 2)
-    (run_dir / "result.json").write_text(json.dumps(result, indent=1, default=str))
-    return result
-
-
-def campaign(set_arg="all", controllers=("planar", "nl-bicycle", "lin-bicycle"), mode="lockstep", jobs=2, out_dir="out/campaign",
-             scenarios=None):
-    """Run every scenario of `set_arg` (or the explicit `scenarios`: names or .toml paths) with
-    every controller; returns a summary and writes report.md / results.json into out_dir."""
-    from ecu import codegen
-    from tools.report import write_report
+def run_specs(specs: list, out_dir, workers=None, scheduler=None, desc="campaign") -> dict:
+    """Run every spec not already ok in out_dir's table; returns {"results", "ran_now", "wall_s",
+    "workers", "table"}. Ctrl-C: the table keeps what finished; KeyboardInterrupt propagates."""
+    from tools.engine import Engine
+    from tools.runspec import run_name, run_spec, spec_hash
+    from tools.table import TABLE_NAME, ResultsTable
     out = Path(out_dir)
     (out / "runs").mkdir(parents=True, exist_ok=True)
-    for controller in controllers:
-        codegen.build(controller, progress=True)
-    todo, results = [], []
-    for scenario in (scenarios or scenarios_for(set_arg)):
-        for controller in controllers:
-            run_dir = out / "runs" / f"{Path(scenario).stem}__{controller}"
-            done = run_dir / "result.json"
-            if done.exists():
-                previous = json.loads(done.read_text())
-                if previous.get("ok"):
-                    results.append(previous)      # resumable: finished runs are kept
-                    continue
-            todo.append((scenario, controller, run_dir))
+    table = ResultsTable(out / TABLE_NAME)
+    by_key, results, todo = {}, [], []
+    for spec in specs:
+        key = spec_hash(spec)
+        by_key[key] = spec
+        previous = table.done(key)
+        if previous is not None:
+            results.append(previous)            # resumable: finished runs are kept
+            continue
+        run_dir = (out / "runs" / run_name(spec)).resolve()
+        (run_dir / ".attempts").unlink(missing_ok=True)
+        todo.append((key, (spec, str(run_dir))))
+    controllers = sorted({s["controller"] for s in specs})
     t0 = time.monotonic()
-    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool, \
-            tqdm(total=len(todo), desc="campaign", unit="run", file=sys.stderr) as bar:
-        futures = {pool.submit(run_one, s, c, d, mode == "lockstep"): (s, c) for s, c, d in todo}
-        for future in as_completed(futures):
-            result = future.result()
-            results.append(result)
-            bar.set_postfix_str(f"{result['scenario']}/{result['controller']} {'ok' if result['ok'] else 'FAILED'}")
-            bar.update()
-    wall = time.monotonic() - t0
+
+    def finished(key, value):
+        if isinstance(value, BaseException):     # the task never returned: its worker died twice
+            spec = by_key[key]
+            value = {"scenario": spec["scenario"]["name"], "controller": spec["controller"], "ok": False,
+                     "error": f"{type(value).__name__}: {str(value).splitlines()[0] if str(value) else ''}",
+                     "spec_hash": key, "attempts": 2}
+        if value.get("attempts", 1) > 1:
+            print(f"{run_name(by_key[key])}: its worker died; retried ({'ok' if value['ok'] else value['error']})",
+                  file=sys.stderr)
+        results.append(value)
+        table.add(by_key[key], value)
+
+    with Engine(workers=workers, scheduler=scheduler, controllers=controllers) as engine:
+        n_workers = engine.n_workers
+        try:
+            if todo:
+                engine.run(run_spec, todo, finished, desc=desc)
+        finally:
+            table.flush()
+    return {"results": results, "ran_now": len(todo), "wall_s": round(time.monotonic() - t0, 1),
+            "workers": n_workers, "table": str(table.path)}
+
+
+def prune_traces(results: list, keep: set) -> None:
+    """Delete the trace and truth of ok runs whose spec hash is not in `keep` (disk for thousands of runs)."""
+    for r in results:
+        if r.get("ok") and r.get("spec_hash") not in keep and r.get("run_dir"):
+            for name in TRACE_FILES:
+                (Path(r["run_dir"]) / name).unlink(missing_ok=True)
+
+
+def campaign(set_arg="all", controllers=("planar", "nl-bicycle", "lin-bicycle"), mode="lockstep", workers=None,
+             out_dir="out/campaign", scenarios=None, scheduler=None):
+    """Run every scenario of `set_arg` (or the explicit `scenarios`: names or .toml paths) with
+    every controller; returns a summary and writes report.md / results.json / results.parquet."""
+    from tools.report import write_report
+    from tools.runspec import make_spec
+    out = Path(out_dir)
+    specs = [make_spec(s, c, lockstep=mode == "lockstep")
+             for s in (scenarios or scenarios_for(set_arg)) for c in controllers]
+    done = run_specs(specs, out, workers=workers, scheduler=scheduler)
+    results = done["results"]
     report = write_report(results, out)
-    return {"runs": len(results), "failed": sum(not r["ok"] for r in results), "ran_now": len(todo),
-            "wall_s": round(wall, 1), "report": str(report), "results": str(out / "results.json")}
+    wall = done["wall_s"]
+    return {"runs": len(results), "failed": sum(not r["ok"] for r in results), "ran_now": done["ran_now"],
+            "wall_s": wall, "runs_per_s": round(done["ran_now"] / wall, 3) if wall > 0 else None,
+            "workers": done["workers"], "report": str(report), "results": str(out / "results.json"),
+            "table": done["table"]}
+
+
+def add_engine_args(p) -> None:
+    """--workers / --scheduler, shared by campaign, sweep, montecarlo and limits."""
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="LocalCluster worker processes (default: one per core)")
+    p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                   help="submit to an existing Dask scheduler instead of starting a LocalCluster")
+
+
+def check_engine_args(args, prog: str) -> str | None:
+    if args.workers is not None and args.workers < 1:
+        return f"{prog}: --workers must be at least 1, got {args.workers}"
+    if args.scheduler and args.workers is not None:
+        return f"{prog}: --workers sizes the LocalCluster; leave it out with --scheduler"
+    if args.scheduler and "://" not in args.scheduler:
+        return f"{prog}: --scheduler {args.scheduler!r} is not an address; write tcp://HOST:PORT"
+    return None
+
+
+def add_args(p) -> None:
+    p.add_argument("--set", default="all", help="1 | 2 | 3 | 4 | prebrake | all")
+    p.add_argument("--scenarios", default=None, help="comma-separated scenario names or .toml files instead of --set")
+    p.add_argument("--controllers", default=CONTROLLERS_DEFAULT)
+    p.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"))
+    add_engine_args(p)
+    p.add_argument("-o", "--output", required=True, metavar="DIR")
+    p.add_argument("--json", action="store_true", help="print runs, failed, wall_s, runs_per_s, workers, results, table")
+
+
+def parse_controllers(text: str, prog: str):
+    from ecu.controller import CONTROLLERS
+    controllers = tuple(c.strip() for c in text.split(",") if c.strip())
+    unknown = [c for c in controllers if c not in CONTROLLERS]
+    if unknown or not controllers:
+        print(f"{prog}: unknown controller(s) {', '.join(unknown) or '(none given)'}; choose from {', '.join(CONTROLLERS)}",
+              file=sys.stderr)
+        return None
+    return controllers
 
 
 def main(args) -> int:
-    controllers = tuple(c.strip() for c in args.controllers.split(",") if c.strip())
-    from ecu.controller import CONTROLLERS
-    unknown = [c for c in controllers if c not in CONTROLLERS]
-    if unknown:
-        print(f"hil campaign: unknown controller(s) {', '.join(unknown)}; choose from {', '.join(CONTROLLERS)}", file=sys.stderr)
+    controllers = parse_controllers(args.controllers, "hil campaign")
+    if controllers is None:
+        return 2
+    bad = check_engine_args(args, "hil campaign")
+    if bad:
+        print(bad, file=sys.stderr)
         return 2
     try:
         scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()] if args.scenarios else None
@@ -104,9 +155,20 @@ def main(args) -> int:
             except ScenarioError as exc:
                 print(f"hil campaign: {exc}", file=sys.stderr)
                 return 2
-        summary = campaign(args.set, controllers, args.mode, args.jobs, args.output, scenarios)
+        summary = campaign(args.set, controllers, args.mode, args.workers, args.output, scenarios, args.scheduler)
     except ValueError as exc:
         print(f"hil campaign: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps(summary))
+    except KeyboardInterrupt:
+        print(f"hil campaign: interrupted; finished runs are in {Path(args.output) / 'results.parquet'}; "
+              "run the same command again to resume", file=sys.stderr)
+        return 130
+    except OSError as exc:
+        print(f"hil campaign: cannot reach the Dask scheduler ({exc}); start it or check --scheduler", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps({k: summary[k] for k in ("runs", "failed", "wall_s", "runs_per_s", "workers", "results", "table")}))
+    else:
+        print(json.dumps(summary))
     return 0 if summary["failed"] == 0 else 1
+

@@ -42,13 +42,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plots", default=None, metavar="DIR", help="write PNG plots to DIR")
     p.add_argument("--warmup", type=float, default=0.0, metavar="S", help="leave the first S seconds out of the ECU timing statistics")
 
-    p = sub.add_parser("campaign", help="run scenario sets x controllers; report.md + results.json")
-    p.add_argument("--set", default="all", help="1 | 2 | 3 | 4 | prebrake | all")
-    p.add_argument("--scenarios", default=None, help="comma-separated scenario names or .toml files instead of --set")
-    p.add_argument("--controllers", default="planar,nl-bicycle,lin-bicycle")
-    p.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"))
-    p.add_argument("--jobs", type=int, default=2)
-    p.add_argument("-o", "--output", required=True, metavar="DIR")
+    p = sub.add_parser("campaign", help="run scenario sets x controllers on Dask; report.md, results.json, results.parquet")
+    from tools.campaign import add_args as _campaign_args
+    _campaign_args(p)
 
     p = sub.add_parser("vcan", help="bring up vcan0 or tell why not")
     p.add_argument("action", choices=("up", "status"))

@@ -69,7 +69,7 @@ def test_campaign_of_two_short_runs_end_to_end_and_resumable(tmp_path):
     scenarios = [_short_scenario(tmp_path, "fast_a", duration_s=6.0),
                  _short_scenario(tmp_path, "fast_b", duration_s=6.0, mu=0.6)]
     out = tmp_path / "campaign"
-    summary = campaign(controllers=("planar",), jobs=2, out_dir=out, scenarios=scenarios)
+    summary = campaign(controllers=("planar",), out_dir=out, scenarios=scenarios)
     assert summary["runs"] == 2 and summary["failed"] == 0 and summary["ran_now"] == 2
     results = json.loads((out / "results.json").read_text())["runs"]
     assert {r["scenario"] for r in results} == {"fast_a", "fast_b"}
@@ -77,7 +77,7 @@ def test_campaign_of_two_short_runs_end_to_end_and_resumable(tmp_path):
         assert r["ok"] and r["collision"] is False and r["dtc_m"] > 0.0
         assert r["scenario_info"]["mu_nominal"] in (0.9, 0.6)
     assert (out / "report.md").read_text().count("fast_") >= 2
-    again = campaign(controllers=("planar",), jobs=2, out_dir=out, scenarios=scenarios)
+    again = campaign(controllers=("planar",), out_dir=out, scenarios=scenarios)
     assert again["ran_now"] == 0 and again["runs"] == 2          # finished runs are skipped
 
 
