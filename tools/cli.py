@@ -8,7 +8,10 @@ DESCRIPTION = """User tools of the HIL NMPC prototype.
   demo        build what is missing, bring up the bus, run plant + ECU + recorder, report
   record      write every frame of a bus to a candump -L log (or .asc/.blf by extension)
   analyze     timing and control KPIs (and plots) from a trace and the DBC
-  campaign    run the paper's scenario sets for several controllers; report beside the paper
+  campaign    run the paper's scenario sets for several controllers on Dask; report beside the paper
+  sweep       a grid over scenario keys x controllers x calibrations on Dask; report with plots
+  montecarlo  uncertain car, tyres, road and wind: collision probability with 95 % intervals
+  limits      the avoidance-limit map: smallest trigger gap per controller, speed and mu
   vcan        bring vcan0 up (`hil vcan up`) or say why it cannot (`hil vcan status`)
   bus-check   two processes exchange protected frames; round trip, losses, rejections
   dbc-report  messages, senders, cycle times, bus load, unprotected messages
@@ -45,6 +48,32 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("campaign", help="run scenario sets x controllers on Dask; report.md, results.json, results.parquet")
     from tools.campaign import add_args as _campaign_args
     _campaign_args(p)
+
+    from tools.campaign import CONTROLLERS_DEFAULT, add_engine_args
+    p = sub.add_parser("sweep", help="grid over scenario keys x controllers x calibrations; report.md + results.parquet")
+    p.add_argument("spec", metavar="SPEC.toml", help="grid spec (example: tools/specs/sweep.toml)")
+    add_engine_args(p)
+    p.add_argument("-o", "--output", required=True, metavar="DIR")
+    p.add_argument("--keep-traces", action="store_true", help="keep every run's trace (default: failures and worst runs)")
+
+    p = sub.add_parser("montecarlo", help="uncertain plant and road: collision probability and DTC distribution")
+    p.add_argument("spec", metavar="SPEC.toml", help="distributions (example: tools/specs/montecarlo.toml)")
+    p.add_argument("--samples", type=int, default=200, metavar="N", help="samples per controller (default 200)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the draws (default 0)")
+    add_engine_args(p)
+    p.add_argument("-o", "--output", required=True, metavar="DIR")
+    p.add_argument("--keep-traces", action="store_true", help="keep every run's trace (default: failures and worst runs)")
+    p.add_argument("--json", action="store_true", help="print per controller collision_prob, ci95_low, ci95_high, dtc_m_p05")
+
+    p = sub.add_parser("limits", help="smallest avoiding trigger gap per controller, speed and mu (bisection); heatmaps")
+    p.add_argument("--controllers", default=CONTROLLERS_DEFAULT)
+    p.add_argument("--speeds", default="60,70,80,90,100,110,120", metavar="KPH,...")
+    p.add_argument("--mus", default="0.3,0.4,0.5,0.6,0.7,0.8,0.9,1.0", metavar="MU,...")
+    p.add_argument("--gap-max", type=float, default=60.0, metavar="M", help="largest trigger gap searched [m]")
+    add_engine_args(p)
+    p.add_argument("-o", "--output", required=True, metavar="DIR")
+    p.add_argument("--keep-traces", action="store_true", help="keep every run's trace (default: failed runs only)")
+    p.add_argument("--json", action="store_true", help="print wall_s and cells [{controller, speed_kph, mu, min_gap_m}]")
 
     p = sub.add_parser("vcan", help="bring up vcan0 or tell why not")
     p.add_argument("action", choices=("up", "status"))
@@ -89,6 +118,9 @@ def main(argv=None) -> int:
     if args.command == "campaign":
         from tools import campaign
         return campaign.main(args)
+    if args.command in ("sweep", "montecarlo", "limits"):
+        import importlib
+        return importlib.import_module(f"tools.{args.command}").main(args)
     if args.command == "vcan":
         from tools import vcan
         ok, message = (vcan.vcan_up if args.action == "up" else vcan.vcan_status)(args.channel)
