@@ -73,7 +73,7 @@ class Engine:
             n = self.workers_wanted or os.cpu_count() or 1
             with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_FAILURES}):
                 self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                            dashboard_address=None, silence_logs=logging.ERROR)
+                                            dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR)
             self.client = Client(self.cluster)
         if self.controllers:
             self.client.register_plugin(SolverPlugin(self.controllers))
