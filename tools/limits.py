@@ -23,12 +23,15 @@ from pathlib import Path
 
 import numpy as np
 
+from dbc.limits import ECU_CYCLE_S
+
 SPEEDS_KPH = (60.0, 70.0, 80.0, 90.0, 100.0, 110.0, 120.0)
 MUS = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 GAP_TOL_M = 0.25
 GAP_MAX_M = 60.0
 NOMINAL_GAP_M = 30.0
 NOMINAL_C2 = 5.0
+FALLBACK_SHARE = 0.5          # a run whose ECU fell back on more cycles than this is flagged in the map
 AFTER_LEAD_S = 1.0            # simulated time after the car's front reaches the lead's far end
 
 
@@ -45,6 +48,16 @@ def smallest_gap_m() -> float:
     return math.ceil(NOMINAL_GAP_M * math.sqrt(NOMINAL_C2 / c2_max) * 100) / 100
 
 
+def _run_name(speed_kph: float, mu: float, gap_m: float) -> str:
+    return f"lim_v{speed_kph:g}_mu{mu:g}_g{gap_m:.4f}"
+
+
+def _cell_of(name: str) -> tuple[float, float]:
+    """(speed_kph, mu) back from a limit run's name."""
+    v, mu, _ = name.removeprefix("lim_").split("_")
+    return float(v[1:]), float(mu[2:])
+
+
 def cell_spec(controller: str, speed_kph: float, mu: float, gap_m: float) -> dict:
     from plant.params import load_vehicle_params
     from tools.runspec import make_spec, scenario_keys
@@ -56,7 +69,7 @@ def cell_spec(controller: str, speed_kph: float, mu: float, gap_m: float) -> dic
     over = {"speed_kph": speed_kph, "mu": mu, "ref_slope": "from_c2", "c2": round(c2_for_gap(gap_m), 6),
             "trigger_gap_m": NOMINAL_GAP_M, "ref_inflection_after_trigger_m": keys["ref_inflection_after_trigger_m"],
             "set": 0, "duration_s": round(duration, 3)}
-    return make_spec(keys, controller, scenario_overrides=over, name=f"lim_v{speed_kph:g}_mu{mu:g}_g{gap_m:.4f}")
+    return make_spec(keys, controller, scenario_overrides=over, name=_run_name(speed_kph, mu, gap_m))
 
 
 class Bisection:
@@ -178,6 +191,13 @@ def write_report(cells: list, results: list, meta: dict, speeds, mus, controller
              f"'≤' marks a cell that avoids even at the smallest gap; '–' one that collides at the largest. "
              f"{meta['runs']} runs, {meta['failed']} failed, {meta['wall_s']} s on {meta['workers']} workers.", ""]
     grids = {c: _grid_of(cells, c, list(speeds), list(mus)) for c in controllers}
+    unsolved = {}       # (controller, speed, mu) whose ECU fell back on most cycles of some run
+    for r in results:
+        sc = r.get("scenario_info") or {}
+        cycles = r.get("ecu_cycles") or sc.get("duration_s", 0.0) / ECU_CYCLE_S
+        if r.get("ok") and cycles and (r.get("fallback_cycles") or 0) > FALLBACK_SHARE * cycles:
+            speed, mu = _cell_of(r["scenario"])
+            unsolved[(r["controller"], speed, mu)] = True
     for c in controllers:
         censored = {(x["speed_kph"], x["mu"]) for x in cells if x["controller"] == c and x["censored"]}
         heatmap_png(grids[c], speeds, mus, "speed [km/h]", "μ", "smallest gap [m]", out / f"limits_{c}.png",
@@ -186,9 +206,12 @@ def write_report(cells: list, results: list, meta: dict, speeds, mus, controller
                   "| μ \\ km/h | " + " | ".join(f"{v:g}" for v in speeds) + " |", "|---" * (len(speeds) + 1) + "|"]
         for i, m in enumerate(mus):
             row = [("≤" if (v, m) in censored else "") + (f"{grids[c][i, j]:.2f}" if np.isfinite(grids[c][i, j]) else "–")
-                   for j, v in enumerate(speeds)]
+                   + ("†" if (c, v, m) in unsolved else "") for j, v in enumerate(speeds)]
             lines.append(f"| {m:g} | " + " | ".join(row) + " |")
         lines.append("")
+    if unsolved:
+        lines += [f"† the ECU's solver failed (fallback) on more than {FALLBACK_SHARE:.0%} of the cycles of a run in this "
+                  "cell: the map there shows the fallback, not the controller.", ""]
     nmpc, base = "planar", [c for c in controllers if c != "planar"]
     if nmpc in grids and base:
         big = meta["gap_max_m"] + GAP_TOL_M        # "collides at every gap" as just beyond the largest
@@ -199,6 +222,12 @@ def write_report(cells: list, results: list, meta: dict, speeds, mus, controller
                     f"best baseline's gap - {nmpc}'s gap (> 0: NMPC avoids, baselines hit)", cmap="RdBu", centred=True)
         wins = [(speeds[j], mus[i], diff[i, j]) for i in range(len(mus)) for j in range(len(speeds)) if diff[i, j] > 0]
         losses = [(speeds[j], mus[i], diff[i, j]) for i in range(len(mus)) for j in range(len(speeds)) if diff[i, j] < 0]
+        lines += ["## The integrated NMPC against each baseline", ""]
+        for b in base:
+            d = fill[b] - fill[nmpc]
+            lines.append(f"- {nmpc} against {b}: a smaller gap in {int((d > 0).sum())} cells, a larger one in "
+                         f"{int((d < 0).sum())}, equal in {int((d == 0).sum())}.")
+        lines.append("")
         lines += ["## Where the integrated NMPC avoids the lead that every baseline hits", "",
                   "![difference](limits_difference.png)", "",
                   f"{len(wins)} of {diff.size} cells have a band of gaps where {nmpc} avoids and "

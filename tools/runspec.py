@@ -13,6 +13,7 @@ import hashlib
 import inspect
 import json
 import os
+import resource
 import time
 import tomllib
 import traceback
@@ -132,6 +133,12 @@ def _reap(run_dir: Path) -> None:
                 pass
 
 
+def _cpu_s() -> float:
+    """CPU seconds of this process and its finished children (the run's processes, once waited for)."""
+    own, kids = resource.getrusage(resource.RUSAGE_THREAD), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def run_spec(spec: dict, run_dir: str, plant_timeout_s: float = 300.0) -> dict:
     """The Dask task: one run (loopback bus, recorder, ECU, plant) on this host; returns its row."""
     from tools.analyze import analyze
@@ -141,7 +148,7 @@ def run_spec(spec: dict, run_dir: str, plant_timeout_s: float = 300.0) -> dict:
     attempts = _attempt(run_dir)
     if attempts > 1:
         _reap(run_dir)
-    t0 = time.monotonic()
+    t0, cpu0 = time.monotonic(), _cpu_s()
     name = spec["scenario"]["name"]
     try:
         scenario_path, params_path = materialise(spec, run_dir)
@@ -165,7 +172,7 @@ def run_spec(spec: dict, run_dir: str, plant_timeout_s: float = 300.0) -> dict:
         result = {**{k: v for k, v in kpis.items() if not isinstance(v, (dict, list))},
                   "scenario": name, "controller": spec["controller"], "set": scen.get("set_id"), "scenario_info": scen,
                   "deadline_misses": ecu["deadline_misses"], "solver_failures": ecu["solver_failures"],
-                  "fallback_cycles": ecu["fallback_cycles"], "solve_ms_p50": ecu["solve_ms_p50"],
+                  "fallback_cycles": ecu["fallback_cycles"], "ecu_cycles": ecu.get("cycles"), "solve_ms_p50": ecu["solve_ms_p50"],
                   "solve_ms_p99": ecu["solve_ms_p99"], "solve_ms_max": ecu["solve_ms_max"],
                   "gate_rejected": run["plant"]["gate"]["rejected_total"], "ok": True, "error": None}
     except Exception as exc:   # a failed run is a row in the table, not the end of the campaign
@@ -175,7 +182,7 @@ def run_spec(spec: dict, run_dir: str, plant_timeout_s: float = 300.0) -> dict:
                   "traceback": traceback.format_exc(limit=3)}
     result.update(spec_hash=spec_hash(spec), calibration=spec.get("calibration"), seed=spec.get("seed"),
                   attempts=attempts, host=os.uname().nodename, run_dir=str(run_dir),
-                  wall_s=round(time.monotonic() - t0, 2))
+                  wall_s=round(time.monotonic() - t0, 2), cpu_s=round(_cpu_s() - cpu0, 2))
     (run_dir / "result.json").write_text(json.dumps(result, indent=1, default=str))
     (run_dir / ".attempts").unlink(missing_ok=True)
     return result
