@@ -28,7 +28,7 @@ KNOWN = {"base", "controllers", "calibrations", "fixed", "grid"}
 
 
 def _tag(key: str, value) -> str:
-    short = {"speed_kph": "v", "mu": "mu", "c2": "c2", "wind_kph": "w", "trigger_gap_m": "gap"}.get(key, key)
+    short = {"speed_kph": "v", "mu": "mu", "c2": "c2_", "wind_kph": "w", "trigger_gap_m": "gap"}.get(key, key)
     return f"{short}{value:g}" if isinstance(value, (int, float)) else f"{short}{value}"
 
 

@@ -144,3 +144,28 @@ def test_a_refused_run_reports_the_plants_message(tmp_path):
     assert run["error"].startswith("plant run: scenario c2_12 does not fit the bus contract")
     assert "c2=12.0" in run["error"] and "run incomplete" not in run["error"]
     assert "c2=12.0" in (tmp_path / "r" / "report.md").read_text()
+
+
+def test_a_small_monte_carlo_reproduces_from_its_seed(tmp_path):
+    base = _scenario(tmp_path, "mcbase", duration_s=3.0)
+    spec = tmp_path / "mc.toml"
+    spec.write_text(f'base = "{base}"\ncontrollers = ["planar"]\n[uncertain]\n'
+                    'mass_kg = { dist = "normal", mean = 1.0, sd = 0.05 }\n'
+                    'friction_scale = { dist = "uniform", low = 0.5, high = 1.0 }\n')
+    outs = []
+    for name in ("a", "b"):
+        proc = _hil("montecarlo", str(spec), "--samples", "2", "--seed", "5", "--workers", "1", "-o", str(tmp_path / name),
+                    "--json")
+        out, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err[-2000:]
+        outs.append(json.loads(out))
+    for summary in outs:
+        planar = summary["controllers"]["planar"]
+        assert {"collision_prob", "ci95_low", "ci95_high", "dtc_m_p05"} <= set(planar)
+        assert planar["runs"] == 2 and planar["ci95_low"] <= planar["collision_prob"] <= planar["ci95_high"]
+    assert outs[0]["controllers"] == outs[1]["controllers"]
+    a, b = (pd.read_parquet(tmp_path / n / "results.parquet").set_index("spec_hash") for n in ("a", "b"))
+    assert sorted(a.index) == sorted(b.index)
+    assert a.loc[b.index, ["p_mass_kg", "p_mu_ref_y", *KPIS]].equals(b[["p_mass_kg", "p_mu_ref_y", *KPIS]])
+    assert a["p_mass_kg"].nunique() == 2                 # two different draws, both reproduced
+    assert (tmp_path / "a" / "dtc_hist.png").stat().st_size > 0 and "95 %" in (tmp_path / "a" / "report.md").read_text()

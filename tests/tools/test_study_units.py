@@ -102,7 +102,7 @@ def test_sweep_is_the_product_of_its_grid(tmp_path):
                     '[grid]\nspeed_kph = [80.0, 100.0]\nc2 = [6.0, 8.0, 10.0]\n')
     specs, grid = sweep.build_specs(sweep.load_spec(path, sweep.KNOWN), "s.toml")
     assert len(specs) == 2 * 3 * 2 and len({spec_hash(s) for s in specs}) == 12
-    assert {s["scenario"]["name"] for s in specs} >= {"nominal_v80_c26", "nominal_v100_c210"}
+    assert {s["scenario"]["name"] for s in specs} >= {"nominal_v80_c2_6", "nominal_v100_c2_10"}
     assert all(s["scenario"]["ref_slope"] == "from_c2" for s in specs)
 
 
