@@ -17,6 +17,7 @@ from tools.commands import (
     monitor,
     record,
     solver_bench,
+    studies,
     timing_bench,
     vcan,
 )
@@ -26,7 +27,10 @@ DESCRIPTION = """User tools of the HIL NMPC prototype.
   demo          build what is missing, bring up the bus, run plant + ECU + recorder, report
   record        write every frame of a bus to a candump -L log (or .asc/.blf by extension)
   analyze       timing and control KPIs (and plots) from a trace and the DBC
-  campaign      run the paper's scenario sets for several controllers; report beside the paper
+  campaign      run the paper's scenario sets for several controllers on Dask; report beside the paper
+  sweep         a grid over scenario keys x controllers x calibrations on Dask; report with plots
+  montecarlo    uncertain car, tyres, road and wind: collision probability with 95 % intervals
+  limits        the avoidance-limit map: smallest trigger gap per controller, speed and mu
   identify      identify the ECU's vehicle model from the plant (step steer, sweeps, ramps, braking)
   monitor       live terminal view of the ECU's mode, counters, solve time, latency, tracking, bus load
   vcan          bring vcan0 up (`hil vcan up`) or say why it cannot (`hil vcan status`)
@@ -41,7 +45,7 @@ DESCRIPTION = """User tools of the HIL NMPC prototype.
 Bus specs (--bus): socketcan:vcan0 | loopback[:PORT] | auto | interface=NAME,channel=CH[,bitrate=N]
 """
 
-COMMANDS = (demo, record, analyze, campaign, identify, monitor, vcan, bus_check, dbc_report, faults, fault_campaign,
+COMMANDS = (demo, record, analyze, campaign, studies, identify, monitor, vcan, bus_check, dbc_report, faults, fault_campaign,
             timing_bench, solver_bench, bench)
 
 

@@ -443,6 +443,8 @@ NOTES_MD = """## Why our numbers may differ from the paper
 
 
 def write_report(results: list, out_dir) -> Path:
+    from tools.report_limit import limit_set_section
+    from tools.report_paper import paper_fit_section
     """Write out_dir/report.md (+ PNG charts) and out_dir/results.json; returns the report path."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -481,6 +483,8 @@ def write_report(results: list, out_dir) -> Path:
     lines += _section_figure(runs, out_dir, 9, "2", "mu", paper.SET2_MUS, "mu [–]", True, notes)
     lines += _claims(runs)
     lines += _section_best_by_set(runs)
+    lines += limit_set_section(runs, out_dir)       # Set 6, when the campaign ran it (tools/report_limit.py)
+    lines += paper_fit_section(runs, out_dir)       # the paper-fit family, likewise (tools/report_paper.py)
     lines += ["## Other paper statements (qualitative)", ""] + [f"- {q}" for q in paper.QUALITATIVE] + [""]
     lines += _section_solve(runs, out_dir, notes)
     lines += _section_runs(runs)
