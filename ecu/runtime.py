@@ -424,20 +424,22 @@ class EcuRuntime:
         idle_since = time.monotonic()
         while not self.stop_requested and (self.max_cycles is None or self.counters.cycles < self.max_cycles):
             state, seen, _ = self.inputs.wait_new_state(seen, 0.5)
+            if state is not None and (commanded_step is None or state.plant_step > commanded_step):
+                idle_since = time.monotonic()
+                self.cycle(k, state.sim_time_s, 0.0)
+                if self.had_valid_inputs:
+                    # k counts the commanded samples: an INIT cycle (a sample that came before the
+                    # scenario, when the ECU joined after the plant's first announcement) does not
+                    # shift the cycle numbers, so the commands are the same whoever started first
+                    commanded_step = state.plant_step
+                    k += 1
+                self._gc_in_slack(k, float("inf"))
+            # after the cycle: the plant's last sample is answered even when its ENDED is already
+            # here (the trace of a lockstep run does not depend on which frame arrived first)
             if self._check_stop(time.monotonic()):
                 break
-            if state is None:
-                if self.had_valid_inputs and time.monotonic() - idle_since > LOCKSTEP_IDLE_EXIT_S:
-                    break
-                continue
-            idle_since = time.monotonic()
-            if commanded_step is not None and state.plant_step <= commanded_step:
-                continue
-            self.cycle(k, state.sim_time_s, 0.0)
-            if self.had_valid_inputs:
-                commanded_step = state.plant_step
-            k += 1
-            self._gc_in_slack(k, float("inf"))
+            if state is None and self.had_valid_inputs and time.monotonic() - idle_since > LOCKSTEP_IDLE_EXIT_S:
+                break
 
     def run(self, rt_priority=RT_PRIORITY_ECU, cpus=None) -> dict:
         self.warm_up_solve_ms = round(self.controller.warm_up() * 1e3, 3)   # before the first cycle
