@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 import sys
+import threading
 import time
 
 import dask
@@ -100,6 +102,17 @@ class Engine:
         futures = {}
         for key, args in jobs:
             futures[self.client.submit(fn, *args, key=f"hil-{key}-{time.monotonic_ns()}", pure=False)] = key
+        # Ctrl-C is remembered as well as raised: should the KeyboardInterrupt land in library code
+        # that swallows it (a C call, a cleanup handler), the loop still stops at the next result
+        interrupted = threading.Event()
+        previous = signal.getsignal(signal.SIGINT) if threading.current_thread() is threading.main_thread() else None
+
+        def on_sigint(signum, frame):
+            interrupted.set()
+            raise KeyboardInterrupt
+
+        if previous is not None:
+            signal.signal(signal.SIGINT, on_sigint)
         try:
             with tqdm(total=len(futures), desc=desc, unit="run", file=sys.stderr, smoothing=0.1) as bar:
                 for future in as_completed(futures):
@@ -110,9 +123,16 @@ class Engine:
                         value = exc
                     on_result(key, value)
                     bar.update()
+                    if interrupted.is_set():
+                        raise KeyboardInterrupt
+            if interrupted.is_set():
+                raise KeyboardInterrupt
         except KeyboardInterrupt:
             self.client.cancel(list(futures))
             raise
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
 
     def submit(self, fn, *args):
         return self.client.submit(fn, *args, pure=False)

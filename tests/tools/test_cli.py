@@ -14,7 +14,7 @@ def _names():
 
 
 def test_every_subcommand_parses_its_help(capsys):
-    assert len(_names()) == len(COMMANDS)
+    assert len(_names()) >= len(COMMANDS)          # a module may add several (tools/commands/studies.py)
     for name in _names():
         with pytest.raises(SystemExit) as done:
             main([name, "--help"])
