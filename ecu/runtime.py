@@ -213,14 +213,19 @@ class EcuRuntime:
             return f"bus down ({self.bus.cause})"
         return self.inputs.error
 
-    def _check_stop(self, now_s: float) -> bool:
-        """The run ends on its own when the plant announces the end of the scenario (a clean end,
-        unless stay_after_end), or with a stop_reason when the bus is given up or the plant has
-        gone silent (real time)."""
+    def _plant_ended(self) -> bool:
+        """The plant has announced the end of its scenario (PLANT_STATUS ENDED): a clean end."""
         if self.inputs.plant_state == "ENDED" and not self.stay_after_end and self.had_valid_inputs:
             if not self.scenario_ended:
                 print("ecu: the plant announced the end of the scenario; stopping", file=sys.stderr, flush=True)
             self.scenario_ended = True
+        return self.scenario_ended
+
+    def _check_stop(self, now_s: float) -> bool:
+        """The run ends on its own when the plant announces the end of the scenario (a clean end,
+        unless stay_after_end), or with a stop_reason when the bus is given up or the plant has
+        gone silent (real time)."""
+        if self._plant_ended():
             return True
         if getattr(self.bus, "gave_up", False):
             self.stop_reason = f"bus {self.bus.spec} given up after {self.bus.give_up_s:.1f} s ({self.bus.cause})"
@@ -392,6 +397,8 @@ class EcuRuntime:
                     sleep_until(next_tick - self.speculate_lead_s)
                     self._speculate_until(next_tick - self.respeculate_stop_s)
             tick = clock.wait_next()
+            if self._plant_ended():      # before the cycle: one after the plant's end would only see stale inputs
+                break
             self.counters.skipped_slots += tick.skipped
             self.cycle(tick.k, tick.tick_s, tick.lateness_s)
             if self._check_stop(tick.tick_s):

@@ -68,6 +68,9 @@ def test_nominal_command_rhythm_and_zero_deadline_misses(nominal_run):
     ecu = run["ecu"]
     assert ecu["deadline_misses"] == 0, ecu
     assert ecu["solver_failures"] == 0
+    # the plant announced its end and the ECU stopped at the next tick, without a FAULT cycle
+    assert ecu["scenario_ended"] is True and ecu["stop_reason"] is None
+    assert ecu["fault_cycles"] == 0 and ecu["final_mode"] == "ACTIVE", ecu["mode_changes"][-3:]
     # only the ACTIVE part of the run: after warm-up, before the plant's last sample
     status = frames["ECU_STATUS"]
     active = [ts for ts, v in status if v["ecu_mode"] == messages.ECU_MODES.index("ACTIVE")]
