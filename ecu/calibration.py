@@ -43,18 +43,14 @@ def calibration_file(name: str | None = None) -> Path:
                            f"nor an existing .toml file; set one of those or unset it")
 
 
-try:
-    VEHICLE_FILE = calibration_file()
-    CALIBRATION_PROBLEM: str | None = None
-except CalibrationError as _exc:         # reported by load_vehicle and the CLIs, not as an import traceback
-    VEHICLE_FILE = CALIBRATIONS["identified"]
-    CALIBRATION_PROBLEM = str(_exc)
+VEHICLE_FILE = CALIBRATIONS["identified"]   # the default calibration's file
 
 
 def check_calibration() -> None:
-    """Raise CalibrationError if HIL_ECU_CALIBRATION names no calibration (the CLIs call it first)."""
-    if CALIBRATION_PROBLEM:
-        raise CalibrationError(CALIBRATION_PROBLEM)
+    """Raise CalibrationError if HIL_ECU_CALIBRATION names no calibration (the CLIs call it first).
+    The variable is read at each call, not at import, so a process that sets it for a run (a
+    campaign worker) builds and loads the calibration it names."""
+    calibration_file()
 
 
 @dataclass(frozen=True)
@@ -195,8 +191,7 @@ def _checked_sections(path: Path, schema: dict, optional: set = frozenset(), top
 
 def load_vehicle(path: Path | None = None) -> Vehicle:
     if path is None:
-        check_calibration()
-        path = VEHICLE_FILE
+        path = calibration_file()
     d = _checked_sections(path, _VEHICLE_SCHEMA, _VEHICLE_OPTIONAL, top_level={"name": str})
     m, g, t, b = d["mass"], d["geometry"], d["tyre"], d["brake"]
     friction = d.get("friction", {})

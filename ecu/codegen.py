@@ -36,7 +36,10 @@ _ROOT = Path(__file__).resolve().parent
 # every source file whose content changes the generated C
 SOURCES = [_ROOT / f for f in ("models.py", "ocp.py", "layout.py", "calibration.py", "online.py", "dugoff.py",
                                "codegen_patch.py", "codegen.py")] + [_ROOT.parent / "dbc" / f for f in ("limits.py", "reference.py")]
-CONFIGS = [calibration.VEHICLE_FILE, calibration.CONTROLLER_FILE]
+def configs() -> list:
+    """The configuration files that shape the solver: the selected calibration (HIL_ECU_CALIBRATION,
+    read now) and the tuning."""
+    return [calibration.calibration_file(), calibration.CONTROLLER_FILE]
 LIB_NAME = "solver"   # C symbol prefix of the generated function
 KEEP_BUILDS = 3       # builds kept per controller in the cache (the newest); older ones are pruned after a build
 
@@ -68,7 +71,7 @@ def cache_key(controller: str) -> str:
     h.update(f"controller={controller}\n".encode())
     for f in SOURCES:
         h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
-    for f in CONFIGS:  # parsed contents: comments and layout do not force a rebuild
+    for f in configs():  # parsed contents: comments and layout do not force a rebuild
         h.update(f.name.encode() + b"\0" + json.dumps(tomllib.loads(f.read_text()), sort_keys=True).encode())
     h.update(f"casadi={importlib.metadata.version('casadi')}\n".encode())
     cc = tun.build["cc"]

@@ -14,8 +14,6 @@ import hashlib
 import json
 import os
 import resource
-import subprocess
-import sys
 import time
 import tomllib
 import traceback
@@ -87,7 +85,7 @@ def _calibration_env(name: str):
     else:
         os.environ[CALIBRATION_ENV] = name
     try:
-        yield name != DEFAULT_CALIBRATION
+        yield
     finally:
         if before is None:
             os.environ.pop(CALIBRATION_ENV, None)
@@ -174,12 +172,9 @@ def run_spec(spec: dict, run_dir: str, plant_timeout_s: float = 300.0) -> dict:
         scenario_path, params_path = materialise(spec, run_dir)
         plant_args = ["--params", str(params_path)] if params_path else []
         extra = {"faults": spec["faults"]} if spec.get("faults") is not None else {}
-        # the ECU's calibration is chosen by HIL_ECU_CALIBRATION (ecu.calibration), which the ECU
-        # process inherits; a worker runs one task at a time, so setting it for the run is safe
-        with _calibration_env(spec.get("calibration", DEFAULT_CALIBRATION)) as calibrated:
-            if calibrated:   # this process's build cache key is the default calibration's: the ECU's own build first
-                subprocess.run([sys.executable, "-m", "ecu.cli", "build", spec["controller"]], check=True,
-                               capture_output=True, text=True)
+        # the ECU's calibration is chosen by HIL_ECU_CALIBRATION (ecu.calibration), which run_session's
+        # build and the ECU process both read; a worker runs one task at a time, so setting it is safe
+        with _calibration_env(spec.get("calibration", DEFAULT_CALIBRATION)):
             run = run_session(f"loopback:{free_port()}", str(scenario_path), spec["controller"], run_dir,
                               lockstep=spec.get("lockstep", True), plant_args=plant_args,
                               plant_timeout_s=plant_timeout_s, **extra)

@@ -11,7 +11,7 @@ def test_key_is_stable_and_per_controller():
 
 
 def test_key_follows_config_and_sources():
-    names = {p.name for p in codegen.SOURCES + codegen.CONFIGS}
+    names = {p.name for p in codegen.SOURCES + codegen.configs()}
     assert {"models.py", "ocp.py", "codegen_patch.py", "limits.py", "vehicle.toml", "controller.toml"} <= names
 
 

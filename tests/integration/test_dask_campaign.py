@@ -37,6 +37,14 @@ def _six(tmp_path: Path) -> str:
     return ",".join(_scenario(tmp_path, f"s{i}", duration_s=3.0, **r) for i, r in enumerate(runs))
 
 
+def _cmdline(proc) -> str:
+    """A process's command line, or "" when it has just exited (a run's process may end any moment)."""
+    try:
+        return " ".join(proc.cmdline())
+    except psutil.Error:
+        return ""
+
+
 def _hil(*args, **kw):
     return subprocess.Popen([PY, "-m", "tools.cli", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
@@ -89,7 +97,7 @@ def test_external_cluster_equals_local_cluster_run_by_run_and_survives_a_killed_
                   "-o", str(tmp_path / "remote"), "--json")
     victim = psutil.Process(workers[0].pid)
     deadline = time.monotonic() + 120
-    while not any("plant.cli" in " ".join(c.cmdline()) for c in victim.children(recursive=True)):
+    while not any("plant.cli" in _cmdline(c) for c in victim.children(recursive=True)):
         assert time.monotonic() < deadline, "no run started on the first worker"
         time.sleep(0.05)
     victim.kill()                                    # dies in the middle of a run
