@@ -36,6 +36,26 @@ class ContractError(Exception):
     """The DBC is missing, malformed or breaks the project's E2E layout rules."""
 
 
+ROLLOVER, SATURATING = "Rollover", "Saturating"     # DBC signal attribute CounterMode
+
+
+def counter_mode(db_signal) -> str | None:
+    """The DBC's CounterMode of a signal: Rollover (sent mod 2^length), Saturating, or None."""
+    attrs = db_signal.dbc.attributes if db_signal.dbc else {}
+    if "CounterMode" not in attrs:
+        return None
+    attr = attrs["CounterMode"]
+    value = attr.value
+    if isinstance(value, int):
+        value = attr.definition.choices[value]
+    return value if value in (ROLLOVER, SATURATING) else None
+
+
+def rollover_modulo(db_signal) -> int | None:
+    """2^length for a Rollover counter, else None."""
+    return 2 ** db_signal.length if counter_mode(db_signal) == ROLLOVER else None
+
+
 @dataclass(frozen=True)
 class MessageSpec:
     name: str
@@ -75,6 +95,9 @@ class Contract:
             self.specs[message.name] = MessageSpec(message.name, message.frame_id, message.length, cycle,
                                                    data_id if protected else None, tuple(message.senders), message)
         self.by_id = {spec.frame_id: spec for spec in self.specs.values()}
+        # (message, signal) -> modulo of the Rollover counters: packed mod 2^length, compared modulo it
+        self.rollover = {(m.name, sig.name): mod for m in self.db.messages for sig in m.signals
+                         if (mod := rollover_modulo(sig)) is not None}
 
     def spec(self, name: str) -> MessageSpec:
         try:
@@ -114,6 +137,9 @@ class Packer:
             value = float(data[signal.name])
             if not math.isfinite(value):
                 raise ValueError(f"{name}: non-finite value {value} for signal {signal.name}")
+            modulo = self.contract.rollover.get((name, signal.name))
+            if modulo is not None:
+                value = value % modulo          # a Rollover counter (DBC CounterMode): any count fits
             if saturate:
                 value = min(max(value, signal.minimum), signal.maximum)
             elif not signal.minimum - 1e-9 <= value <= signal.maximum + 1e-9:

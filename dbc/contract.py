@@ -24,6 +24,7 @@ class VehicleState:
     ax_mps2: float                  # body-frame longitudinal acceleration (accelerometer)
     ay_mps2: float                  # body-frame lateral acceleration (accelerometer)
     drive_torque_nm: float          # total drive torque at the front axle (FWD), split equally
+    frame_seq: int = 0              # local road frame of x/y (mod 16, +1 per re-base; VEH_TIME.frame_seq)
 
 
 @dataclass(frozen=True)
@@ -46,3 +47,4 @@ class ScenarioInfo:
     prebrake_decel_mps2: float      # deceleration demand of the pre-braking phase (0: none)
     prebrake_start_x_m: float       # road x where pre-braking starts (ends at trigger_x_m)
     duration_s: float               # scenario length in simulation time
+    frame_seq: int = 0              # local road frame whose positions this gives (SCN_BRAKE.frame_seq)

@@ -38,10 +38,11 @@ _SCENARIO_SIGNALS = {   # ScenarioInfo field -> (message, signal)
     "ref_inflection_x_m": ("SCN_REF", "ref_inflection_x"), "trigger_x_m": ("SCN_REF", "trigger_x"),
     "lead_rear_x_m": ("SCN_LEAD", "lead_rear_x"), "lead_center_y_m": ("SCN_LEAD", "lead_center_y"),
     "lead_length_m": ("SCN_LEAD", "lead_length"), "lead_width_m": ("SCN_LEAD", "lead_width"),
-    "duration_s": ("SCN_LEAD", "duration"),
+    "duration_s": ("SCN_BRAKE", "duration"), "frame_seq": ("SCN_BRAKE", "frame_seq"),
     "prebrake_decel_mps2": ("SCN_BRAKE", "prebrake_decel"), "prebrake_start_x_m": ("SCN_BRAKE", "prebrake_start_x"),
 }
-_INT_FIELDS = ("scenario_id", "set_id")
+_INT_FIELDS = ("scenario_id", "set_id", "frame_seq")
+FRAME_MODULO = 16            # VEH_TIME / SCN_BRAKE frame_seq: 4 bits
 MAX_PREDICT_SAMPLES = 2      # a missing frame is predicted from one at most this many samples (20 ms of state) older
 LATE_FRAME_PERIODS = 4       # a frame behind the open sample is a late one only within this many periods
 
@@ -58,7 +59,7 @@ def state_frames(packer: Packer, state: VehicleState, plant_dt_s: float, counter
     """The six frames of one plant sample (values saturate at the signal ranges, like a sensor)."""
     tb, ws = state.brake_torque_nm, state.wheel_speed_radps
     groups = (
-        ("VEH_TIME", {"plant_step": state.plant_step % 2 ** 32, "plant_dt": plant_dt_s}),
+        ("VEH_TIME", {"plant_step": state.plant_step, "plant_dt": plant_dt_s, "frame_seq": state.frame_seq}),
         ("VEH_DYN", {"vx": state.vx_mps, "vy": state.vy_mps, "yaw_rate": state.yaw_rate_radps}),
         ("VEH_POSE", {"x": state.x_m, "y": state.y_m, "yaw": state.yaw_rad}),
         ("VEH_STEER_ACC", {"road_wheel_angle": state.road_wheel_angle_rad, "ax": state.ax_mps2, "ay": state.ay_mps2,
@@ -78,7 +79,7 @@ def vehicle_state(values: dict) -> VehicleState:
         yaw_rad=p["yaw"], x_m=p["x"], y_m=p["y"],
         road_wheel_angle_rad=s["road_wheel_angle"], ax_mps2=s["ax"], ay_mps2=s["ay"], drive_torque_nm=s["drive_torque"],
         brake_torque_nm=tuple(b[f"brake_torque_{w}"] for w in WHEELS),
-        wheel_speed_radps=tuple(wh[f"wheel_speed_{w}"] for w in WHEELS),
+        wheel_speed_radps=tuple(wh[f"wheel_speed_{w}"] for w in WHEELS), frame_seq=int(t["frame_seq"]),
     )
 
 
@@ -101,7 +102,7 @@ def command_frames(packer: Packer, command: Command):
     """Brake frame first, steer frame last; both carry ecu_cycle mod 16 as alive counter."""
     counter = command.ecu_cycle % 16
     brake = {f"brake_torque_cmd_{w}": command.brake_torque_cmd_nm[i] for i, w in enumerate(WHEELS)}
-    steer = {"road_wheel_angle_cmd": command.road_wheel_angle_cmd_rad, "ecu_cycle": command.ecu_cycle % 65536}
+    steer = {"road_wheel_angle_cmd": command.road_wheel_angle_cmd_rad, "ecu_cycle": command.ecu_cycle}   # rolls over (DBC)
     return [packer.pack("ECU_BRAKE_CMD", brake, counter=counter), packer.pack("ECU_STEER_CMD", steer, counter=counter)]
 
 

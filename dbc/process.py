@@ -4,6 +4,7 @@ normal stops, and the stop summary goes to stdout as one JSON line (and to a fil
 import json
 import os
 import signal
+import struct
 import threading
 
 # SCHED_FIFO priorities where permitted (all sleep-driven): the ECU (scheduler 50, solver 49,
@@ -15,6 +16,35 @@ import threading
 RT_PRIORITY_ECU = 50
 RT_PRIORITY_BUS = 47
 RT_PRIORITY_PLANT = 45
+
+
+def rss_bytes() -> int:
+    """Resident memory of this process (0 where /proc is missing): a long run must not grow."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except OSError:
+        return 0
+
+
+def socket_queue_bytes(bus) -> dict:
+    """Bytes waiting in the bus socket's receive and send queues (FIONREAD / TIOCOUTQ): a
+    receiver that falls behind over a long run shows as a growing rx backlog. {} where the bus
+    has no socket (in-process virtual bus) or the ioctl is not there."""
+    import fcntl
+    import termios
+    inner = getattr(bus, "_inner", bus)          # dbc.bus.ResilientBus wraps the python-can bus
+    sock = getattr(inner, "socket", None)
+    if sock is None:
+        return {}
+    out = {}
+    try:
+        fd = sock.fileno()
+        for key, request in (("rx", termios.FIONREAD), ("tx", termios.TIOCOUTQ)):
+            out[key] = struct.unpack("i", fcntl.ioctl(fd, request, b"\0\0\0\0"))[0]
+    except (OSError, ValueError):
+        return {}
+    return out
 
 
 def thread_ids() -> list[int]:

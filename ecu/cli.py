@@ -52,6 +52,10 @@ def build_parser():
     p.add_argument("--rt-priority", type=int, default=RT_PRIORITY_ECU, help="SCHED_FIFO priority where permitted (0: do not ask)")
     p.add_argument("--cpu", type=int, action="append", default=None, help="pin to this CPU (repeatable)")
     g = p.add_argument_group("fault injection (test hooks on the real path)")
+    g.add_argument("--first-cycle", type=int, default=0, metavar="N",
+                   help="bus cycle number of the first cycle (wrap tests: just below 65536)")
+    g.add_argument("--counter-start", type=int, default=0, metavar="N",
+                   help="add N to every ECU_COUNTERS / solver_failure_count value on the bus (wrap tests: just below 1024)")
     g.add_argument("--inject-delay-ms", type=float, default=0.0, help="add this delay after the solve")
     g.add_argument("--inject-delay-every", type=int, default=0, help="... every N-th solve")
     g.add_argument("--inject-failure-every", type=int, default=0, help="force a solver failure every N-th solve")

@@ -3,7 +3,10 @@ consistent vehicle-state snapshot and scenario kept for the scheduler.
 
 A lost VEH_* frame does not void its sample: dbc.messages.SampleAssembler builds it from
 the freshest frames, predicting the missing group from its previous frame over at most two
-10 ms periods. A receive thread that dies sets `error` (the runtime goes to FAULT)."""
+10 ms periods. A receive thread that dies sets `error` (the runtime goes to FAULT).
+
+A track re-bases the road frame (VEH_TIME / SCN_BRAKE frame_seq, plant/track.py): a snapshot is
+handed out only with the scenario announced for its own frame, never with another frame's."""
 
 import sys
 import threading
@@ -27,6 +30,8 @@ class InputMonitor:
         self.state = None            # latest VehicleState
         self.state_rx_s = None       # monotonic time its last frame arrived
         self.scenario = None         # latest ScenarioInfo
+        self._by_frame = {}          # frame_seq -> latest ScenarioInfo announced in that frame
+        self._frame = None           # frame_seq of the latest snapshot
         self.snapshots = 0
         self.plant_state = None      # PLANT_STATUS (dbc.messages.PLANT_STATES); ENDED: the scenario is over
         self.error = None            # why the receive thread ended, if it did on its own
@@ -69,6 +74,9 @@ class InputMonitor:
             state = self._states.feed(name, values, counter, now)
             if state is not None:
                 with self._new_state:
+                    if state.frame_seq != self._frame:     # a re-base: the other frames' scenarios are history
+                        self._frame = state.frame_seq
+                        self._by_frame = {f: sc for f, sc in self._by_frame.items() if f == state.frame_seq}
                     self.state, self.state_rx_s = state, now
                     self.snapshots += 1
                     self._new_state.notify_all()
@@ -77,11 +85,16 @@ class InputMonitor:
             if scenario is not None:
                 with self._lock:
                     self.scenario = scenario
+                    self._by_frame[scenario.frame_seq] = scenario
+
+    def _scenario_of_state(self):
+        """The scenario of the latest snapshot's frame (None until it has been announced)."""
+        return self._by_frame.get(self.state.frame_seq) if self.state is not None else self.scenario
 
     def latest(self):
         """(state, state_rx_s, scenario) as one consistent read."""
         with self._lock:
-            return self.state, self.state_rx_s, self.scenario
+            return self.state, self.state_rx_s, self._scenario_of_state()
 
     def wait_new_state(self, after_snapshot: int, timeout_s: float):
         """Lockstep: block until snapshot number `after_snapshot` + 1 (or later) has arrived.
@@ -91,9 +104,9 @@ class InputMonitor:
             while self.snapshots <= after_snapshot:
                 remaining = deadline - self.clock()
                 if remaining <= 0 or self._stop or self.error:
-                    return None, self.snapshots, self.scenario
+                    return None, self.snapshots, self._scenario_of_state()
                 self._new_state.wait(remaining)
-            return self.state, self.snapshots, self.scenario
+            return self.state, self.snapshots, self._scenario_of_state()
 
     def assembly_stats(self) -> dict:
         return self._states.stats()

@@ -11,7 +11,7 @@ import gc
 import os
 import sys
 
-from dbc.process import RT_PRIORITY_ECU, set_fifo, thread_ids
+from dbc.process import RT_PRIORITY_ECU, rss_bytes, set_fifo, thread_ids  # noqa: F401  (rss_bytes: one implementation for ECU and plant)
 
 SWITCH_INTERVAL_S = 0.0005   # GIL hand-over bound: the scheduler thread gets the GIL within 0.5 ms
 # below the scheduler (it must preempt a solve to send the fallback on time), above the plant
@@ -45,11 +45,3 @@ def freeze_gc() -> None:
     gc.collect()
     gc.freeze()
     gc.disable()
-
-
-def rss_bytes() -> int:
-    try:
-        with open("/proc/self/statm") as f:
-            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-    except OSError:
-        return 0

@@ -39,6 +39,7 @@ from dbc.limits import BRAKE_REMEET_GAP_NM, ECU_CYCLE_S, GATE_BRAKE_RELEASE_NMPS
 from dbc.process import RT_PRIORITY_ECU, emit_summary, stop_on_signals
 from dbc.reference import lane_change_reference
 from ecu import rt
+from ecu.health import HealthSeries
 from ecu.inputs import InputMonitor
 from ecu.scheduler import CycleClock, sleep_until
 from ecu.worker import Injection, SolverWorker
@@ -115,7 +116,8 @@ def _pct(values, q):
 class EcuRuntime:
     def __init__(self, bus, controller, lockstep=False, injection=None, send_deadline_s=SEND_DEADLINE_S, send_slot_s=SEND_SLOT_S,
                  prefetch_lead_s=PREFETCH_LEAD_S, speculate_lead_s=SPECULATE_LEAD_S,
-                 stale_s=STATE_STALE_S, max_cycles=None, time_dilation=1.0, stay_after_end=False):
+                 stale_s=STATE_STALE_S, max_cycles=None, time_dilation=1.0, stay_after_end=False,
+                 first_cycle=0, counter_start=0):
         self.bus = bus
         self.controller = controller
         self.lockstep = lockstep
@@ -138,6 +140,10 @@ class EcuRuntime:
         self.packer = Packer()
         self.counters = Counters()
         self.history = History()
+        self.health = HealthSeries(bus, time_dilation)   # per-minute series (ecu.health)
+        self.first_cycle = first_cycle       # bus cycle number of cycle 0, and ...
+        self.counter_start = counter_start   # ... the ECU_COUNTERS start: test hooks for the rollovers (wrap test)
+        self.frame_seq = None                # local road frame of the last state used (a track re-bases it)
         self.mode = MODE["INIT"]
         self.stop_requested = False
         self.plan = None                 # (N, 5) commands of the last feasible plan
@@ -181,7 +187,7 @@ class EcuRuntime:
         return time.monotonic()
 
     def _command_frames(self, k: int, angle: float, brake):
-        return messages.command_frames(self.packer, messages.Command(k, angle, tuple(float(b) for b in brake)))
+        return messages.command_frames(self.packer, messages.Command(k + self.first_cycle, angle, tuple(float(b) for b in brake)))
 
     def _deliver(self, job: int, angle: float, brake) -> float | None:
         """Worker thread, the moment a feasible command is ready: its frames go to the bus at the
@@ -257,13 +263,14 @@ class EcuRuntime:
                 "ecu_mode": self.mode, "solver_status": solver_status,
                 "sqp_iterations": result.iterations if result is not None else 0,
                 "qp_iterations": result.qp_iterations if result is not None else 0,
-                "solve_time": solve_s, "ecu_cycle": k % 65536, "consecutive_misses": c.consecutive_misses}, saturate=True),
-            self.packer.pack("ECU_COUNTERS", {
-                "deadline_miss_count": c.deadline_misses, "overrun_count": c.overruns + c.skipped_slots,
-                "fallback_cycle_count": c.fallback_cycles, "stale_input_count": c.stale_input_cycles,
-                "rejected_frame_count": self.inputs.rejected_frames}, saturate=True),
+                "solve_time": solve_s, "ecu_cycle": k + self.first_cycle, "consecutive_misses": c.consecutive_misses},
+                saturate=True),   # the cycle and the counters roll over (DBC CounterMode), the rest saturates
+            self.packer.pack("ECU_COUNTERS", {name: value + self.counter_start for name, value in (
+                ("deadline_miss_count", c.deadline_misses), ("overrun_count", c.overruns + c.skipped_slots),
+                ("fallback_cycle_count", c.fallback_cycles), ("stale_input_count", c.stale_input_cycles),
+                ("rejected_frame_count", self.inputs.rejected_frames))}, saturate=True),
             self.packer.pack("ECU_TIMING", {
-                "solver_failure_count": c.solver_failures, "max_lateness": c.max_lateness_s,
+                "solver_failure_count": c.solver_failures + self.counter_start, "max_lateness": c.max_lateness_s,
                 "cycle_latency": latency_s, "input_age": input_age_s if np.isfinite(input_age_s) else 0.1023,
                 "wakeup_lateness": max(lateness_s, 0.0)}, saturate=True),
         ]
@@ -289,6 +296,8 @@ class EcuRuntime:
             state, state_rx, scenario = self.inputs.latest()
             input_age = tick_s - state_rx if state_rx is not None else float("inf")
             fresh = state is not None and scenario is not None and input_age <= self.stale_s
+        if fresh and state.frame_seq != self.frame_seq:       # a re-base (a track's next local frame): cold start
+            self.need_reset, self.frame_seq = True, state.frame_seq
         bus_fault = self._bus_fault()
         if bus_fault:
             fresh = False
@@ -375,6 +384,8 @@ class EcuRuntime:
                          to_worker_s=outcome.started_s - tick_s if outcome is not None and not self.lockstep else np.nan,
                          worker_s=outcome.ready_s - outcome.started_s if outcome is not None else np.nan,
                          to_send_s=sent_s - outcome.ready_s if outcome is not None and not self.lockstep else np.nan)
+        self.health.record(tick_s, sent_s, latency if command is not None else np.nan,
+                           outcome.result.solve_time_s if outcome is not None and outcome.result is not None else np.nan, c)
 
     # --- loops --------------------------------------------------------------------------------
     def _gc_in_slack(self, k: int, next_tick_s: float):
@@ -499,6 +510,7 @@ class EcuRuntime:
             "rss_mb": [round(r / 2 ** 20, 2) for r in self.rss], "send_errors": self.send_errors,
             "input_errors": self.errors, "rt": self.rt_notes, "warm_up_solve_ms": getattr(self, "warm_up_solve_ms", None),
             "wall_time_s": round(wall_s, 3), "cpu_time_s": round(cpu_s, 3),
+            "health": self.health.series(), "health_dropped_windows": self.health.dropped_windows,
         }
 
 
@@ -523,7 +535,8 @@ def main(args) -> int:
                          send_deadline_s=args.send_deadline_ms / 1e3, send_slot_s=args.send_slot_ms / 1e3,
                          prefetch_lead_s=args.prefetch_lead_ms / 1e3, speculate_lead_s=args.speculate_lead_ms / 1e3,
                          max_cycles=args.cycles,
-                         time_dilation=args.time_dilation, stay_after_end=args.stay_after_end)
+                         time_dilation=args.time_dilation, stay_after_end=args.stay_after_end,
+                         first_cycle=args.first_cycle, counter_start=args.counter_start)
 
     stop_on_signals(runtime)
     print(f"ecu: {args.controller} on {args.bus} ({'lockstep' if args.lockstep else 'real time, 35 ms'})",

@@ -21,7 +21,7 @@ from collections import deque
 from dbc import messages
 from dbc.codec import Packer, Receiver
 from dbc.limits import ECU_CYCLE_S
-from dbc.process import RT_PRIORITY_PLANT, drop_realtime, emit_summary, set_fifo, stop_on_signals
+from dbc.process import RT_PRIORITY_PLANT, drop_realtime, emit_summary, rss_bytes, set_fifo, stop_on_signals
 from plant.gate import SafetyGate
 
 TICK_S = 0.002                       # real-time loop period: two 1 kHz steps per wake-up
@@ -30,17 +30,21 @@ SCENARIO_PERIOD_S = 0.100            # SCN_* GenMsgCycleTime
 LOCKSTEP_COMMAND_TIMEOUT_S = 10.0    # wall time without a command before a lockstep run gives up
 REPUBLISH_WAIT_S = 0.2               # while waiting for the ECU, re-announce the current sample
 TRUTH_FLUSH_S = 1.0                  # ground truth reaches the file at least this often (wall s)
+RSS_EVERY_S = 10.0                   # resident-memory sample period (wall s) for the summary: a long run must not grow
+RSS_SAMPLES = 4096                   # ... at most this many kept (11 h)
 ACCEPT_LOG = 4096                    # gate acceptances kept for the fault campaign's recovery figure
 
 
 class PlantProcess:
     def __init__(self, bus, scenario, params, lockstep=False, truth_path=None, wait_for_ecu_s=30.0,
                  silence_at_s=None, silence_for_s=0.0, noise=False, seed=None, time_dilation=1.0):
+        from plant.track import Track
         from plant.vehicle import VehicleSim
         self.bus = bus
         self.scenario = scenario
-        self.info = scenario.bus_info(params)
-        self.sim = VehicleSim(params, scenario, seed=seed, noise=noise)
+        self.track = Track(scenario, params) if scenario.track is not None else None
+        self.info = self.track.info() if self.track else scenario.bus_info(params)
+        self.sim = VehicleSim(params, self.track.scenario if self.track else scenario, seed=seed, noise=noise)
         self.lockstep = lockstep
         self.wait_for_ecu_s = wait_for_ecu_s
         self.time_dilation = time_dilation   # wall seconds per simulated second (emulated guests: > 1)
@@ -62,6 +66,7 @@ class PlantProcess:
         self.samples = 0              # state samples published (their alive counter is samples % 16)
         self.announcements = 0        # scenario announcements published
         self.overruns = 0
+        self.rebases = 0              # local-frame changes of a track (plant.track)
         self.max_lateness_s = 0.0
         self.send_errors = 0
         self.sched = "SCHED_OTHER (lockstep: not real time)"
@@ -70,6 +75,8 @@ class PlantProcess:
         self.t0_monotonic = None      # monotonic time of model time 0 (real time)
         self._modes = {}              # ecu_cycle -> ecu_mode of the latest status frames
         self._last_truth_flush = time.monotonic()
+        self.rss = [rss_bytes()]
+        self._last_rss = time.monotonic()
         self.error = None
 
     # --- bus side ---------------------------------------------------------------------------
@@ -162,6 +169,10 @@ class PlantProcess:
         return self.error is not None
 
     def _flush_truth(self, force: bool = False):
+        now = time.monotonic()
+        if now - self._last_rss >= RSS_EVERY_S and len(self.rss) < RSS_SAMPLES:
+            self.rss.append(rss_bytes())
+            self._last_rss = now
         if self.truth is None:
             return
         self.truth.write_pending()
@@ -177,6 +188,17 @@ class PlantProcess:
         self.sim.step()
         if self.truth is not None:
             self.truth.append(self.sim)
+        if self.track is not None and self.track.due(self.sim.x_m):
+            self._rebase()
+
+    def _rebase(self):
+        """A track's segment has ended: the next local frame, and its manoeuvre announced before
+        the first sample in it (plant.track), so a receiver never pairs a sample with the wrong frame."""
+        dx, dy = self.track.advance()
+        self.sim.rebase(dx, dy, self.track.scenario)
+        self.info = self.track.info()
+        self.rebases += 1
+        self.publish_scenario()
 
     def run_realtime(self):
         self.sched = set_fifo(RT_PRIORITY_PLANT)
@@ -286,6 +308,7 @@ class PlantProcess:
             rx.join(1.0)
             if self.truth is not None:
                 self.truth.close()
+        self.rss.append(rss_bytes())
         if self.error is None and getattr(self.bus, "down", False):
             self.error = f"scenario ended with the bus {self.bus.spec} down ({self.bus.cause})"
         wall = time.monotonic() - wall0
@@ -294,7 +317,8 @@ class PlantProcess:
                 "wall_time_s": round(wall, 3), "cpu_time_s": round(time.process_time() - cpu0, 3),
                 "realtime_factor": round(self.sim.time_s / wall, 2) if wall > 0 else None,
                 "overruns": self.overruns, "max_lateness_ms": round(self.max_lateness_s * 1e3, 3),
-                "samples_published": self.samples, "frames_sent": self.frames_sent, "plant_state": self.plant_state, "send_errors": self.send_errors,
+                "samples_published": self.samples, "rebases": self.rebases,
+                "rss_mb": [round(r / 2 ** 20, 2) for r in self.rss], "frames_sent": self.frames_sent, "plant_state": self.plant_state, "send_errors": self.send_errors,
                 "gate": self.gate.stats(), "rx": self.receiver.stats(), "commands": self.commands.stats(),
                 "sched": self.sched, "error": self.error, "t0_monotonic": self.t0_monotonic,
                 "gate_accepts": self.accept_log, "truth_rows": self.truth.rows_written if self.truth else None,
@@ -313,6 +337,9 @@ def main(args) -> int:
         print(f"plant run: {exc}", file=sys.stderr)
         return 2
     try:   # the scenario must fit the DBC (positions, duration) before anything runs
+        if scenario.track is not None:
+            from plant.track import check_geometry
+            check_geometry(scenario, params, ValueError)
         messages.scenario_frames(Packer(), scenario.bus_info(params), 0)
     except ValueError as exc:
         bus.shutdown()

@@ -15,6 +15,10 @@ Reference slope (docs/scenarios.md §3): k = logistic_slope_for_c2(C2, 25 m/s, C
   shape relative to the lead vehicle (a gentler lane change starts proportionally earlier).
   The file holds the nominal 30 m / 26 m; `Scenario` holds the scaled values.
 
+Long runs: a `[track]` table (segment_length_m, speeds_kph, mus) makes the file a track of
+manoeuvres in re-based local frames (plant/track.py); its duration_s may be hours. A single
+manoeuvre must stay within the bus's position range (VEH_POSE.x) for its whole duration.
+
 Plant options: `abs = true` switches on the plant's ABS (plant/abs.py) for the run; the key is
 optional and defaults to false, as the paper's brake model has no ABS.
 """
@@ -23,7 +27,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from dbc.contract import ScenarioInfo
@@ -65,6 +69,7 @@ class Scenario:
     prebrake_decel_mps2: float
     prebrake_duration_s: float
     abs_enabled: bool = False               # plant option: ABS slip control (plant.abs); off as in the paper
+    track: object = None                    # plant.track.TrackSpec: a track of manoeuvres; None: one manoeuvre
 
     @property
     def prebrake_start_x_m(self) -> float:
@@ -126,13 +131,13 @@ _NUMERIC_KEYS = {
     "lead_width_m": (0.0, 5.0, False),
     "lead_center_y_m": (-20.0, 20.0, True),
     "lead_in_s": (0.0, 60.0, True),
-    "duration_s": (0.0, 600.0, False),
+    "duration_s": (0.0, 41943.0, False),      # SCN_BRAKE.duration carries 11.6 h
     "prebrake_decel_mps2": (0.0, 10.0, True),
     "prebrake_duration_s": (0.0, 30.0, True),
 }
 _INT_KEYS = {"scenario_id": (0, 255), "set": (0, SET_PAPER_FIT)}
 _STR_KEYS = {"ref_slope": ("nominal", "from_c2")}
-_OPTIONAL = {"description", "abs"}        # abs: optional, default false (the paper's brakes have no ABS)
+_OPTIONAL = {"description", "abs", "track"}   # abs: optional, default false (the paper's brakes have no ABS)
 
 
 def list_scenarios() -> list[str]:
@@ -223,10 +228,22 @@ def load_scenario(name_or_path) -> Scenario:
         duration_s=vals["duration_s"], prebrake_decel_mps2=decel, prebrake_duration_s=t_pb,
         abs_enabled=abs_enabled,
     )
+    if "track" in raw:
+        from plant.track import parse_track
+        sc = replace(sc, track=parse_track(raw["track"], path.name, ScenarioError))
     if sc.duration_s <= sc.trigger_time_s:
         raise ScenarioError(f"{path.name}: duration_s = {sc.duration_s} ends before the trigger at "
                             f"{sc.trigger_time_s:.2f} s; make it longer")
+    x_max = _pose_x_max()
+    if sc.track is None and sc.speed_set_mps * sc.duration_s > x_max:
+        raise ScenarioError(f"{path.name}: {sc.speed_set_mps * sc.duration_s:.0f} m of driving in {sc.duration_s:g} s passes the "
+                            f"bus's position range (VEH_POSE.x <= {x_max:.0f} m); shorten it or make it a track ([track], see track.toml)")
     return sc
+
+
+def _pose_x_max() -> float:
+    from dbc.codec import load_contract
+    return load_contract().spec("VEH_POSE").db_message.get_signal_by_name("x").maximum
 
 
 __all__ = ["Scenario", "ScenarioError", "list_scenarios", "load_scenario", "SCENARIO_DIR"]

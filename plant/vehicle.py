@@ -151,6 +151,7 @@ class VehicleSim:
         v0 = self._v0
         self.time_s = 0.0
         self.step_count = 0
+        self.frame_seq = 0                  # local road frame (re-based on a track, plant.track)
         self.x_m = 0.0
         self.y_m = 0.0
         self.yaw_rad = 0.0
@@ -195,6 +196,18 @@ class VehicleSim:
                           p.bias_ay_mps2 * rng.uniform(-1, 1))
         else:
             self._bias = (0.0, 0.0, 0.0)
+
+    def rebase(self, dx_m: float, dy_m: float, scenario: Scenario, frame_modulo: int = 16) -> None:
+        """Move to the next local road frame of a track (plant.track): the pose shifts by (dx, dy)
+        (a translation: velocities and heading stay), the road's friction and the set speed
+        become the next manoeuvre's."""
+        p = self.params
+        self.x_m -= dx_m
+        self.y_m -= dy_m
+        self.frame_seq = (self.frame_seq + 1) % frame_modulo
+        self._lam_mux = scenario.mu / p.mu_ref_x
+        self._lam_muy = scenario.mu / p.mu_ref_y
+        self._v0 = self.speed_set_mps = scenario.speed_set_mps
 
     # ----------------------------------------------------------------------------------------
     def set_command(self, road_wheel_angle_cmd_rad: float, brake_torque_cmd_nm) -> None:
@@ -540,7 +553,7 @@ class VehicleSim:
             plant_step=step, sim_time_s=self.time_s,
             vx_mps=vals[0], vy_mps=vals[1], yaw_rate_radps=vals[2], yaw_rad=vals[3], x_m=vals[4], y_m=vals[5],
             road_wheel_angle_rad=vals[6], brake_torque_nm=tuple(brake), wheel_speed_radps=tuple(wheel),
-            ax_mps2=vals[7], ay_mps2=vals[8], drive_torque_nm=self.drive_torque_nm,
+            ax_mps2=vals[7], ay_mps2=vals[8], drive_torque_nm=self.drive_torque_nm, frame_seq=self.frame_seq,
         )
 
 

@@ -28,6 +28,8 @@ from tools import kpi
 from tools.analysis.control import CONTROL_KEYS, constraint_checks, control, friction_use
 from tools.analysis.decoding import DecodedTrace, bus_to_sim, decode, state_arrays
 from tools.analysis.definitions import DEFINITIONS
+from tools.analysis.health import minute_series, worst
+from tools.analysis.manoeuvres import is_track, track_kpis
 from tools.analysis.reading import GARBLED, READER_ERROR, AnalyzeError, load_truth, read_trace
 from tools.analysis.text import format_summary
 from tools.analysis.timing import ecu_timing, message_timing
@@ -58,7 +60,8 @@ def _clean(v):
     return v
 
 
-def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s: float = WARMUP_S_DEFAULT) -> dict:
+def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s: float = WARMUP_S_DEFAULT,
+            ecu_summary_path=None) -> dict:
     """Analyse one trace. Returns a JSON-ready dict (see DEFINITIONS for every KPI).
     Raises AnalyzeError for a missing or unreadable trace / truth file, ContractError for the DBC."""
     contract = load_contract(str(dbc_path) if dbc_path else None)
@@ -75,12 +78,12 @@ def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s
     if bad.get(READER_ERROR):
         notes.append("the trace reader stopped on a broken record; the rest of the file was not read")
 
-    timing = ecu_timing(decoded, warmup_s)
+    timing = ecu_timing(decoded, warmup_s, contract)
     messages = message_timing(decoded, contract)
     st = state_arrays(decoded)
     infos = [i for _, i in decoded.scenarios]
     info = infos[0] if infos else None
-    if infos and any(i != info for i in infos[1:]):
+    if infos and any(i != info for i in infos[1:]) and not is_track(st):
         notes.append("the scenario announcement changes within the trace; KPIs use the first one")
 
     result = {
@@ -110,8 +113,27 @@ def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s
     for key in CONTROL_KEYS:
         result[key] = None
     ctrl = None
+    track = track_kpis(decoded, st) if is_track(st) else None
+    result["track"] = track
+    ecu_health = _ecu_health(ecu_summary_path)
+    result["health"] = minute_series(decoded, st, contract.rollover, ecu_health)
+    result["health_worst"] = {k: worst(result["health"], k) for k in
+                              ("deadline_misses", "period_ms_p99_dev", "latency_ms_p99", "solve_ms_p99")}
     if st is None:
         notes.append("no complete VEH_* state sample in the trace: no control KPIs")
+    elif track is not None:
+        notes.append(f"a track of {track['segments']} local frames: control KPIs per manoeuvre (under 'track'); "
+                     "dtc_m is the smallest, overshoot_pct the largest, collision any")
+        notes.extend(track["notes"])
+        beta = kpi.sideslip(st["vx_mps"], st["vy_mps"])
+        beta_rate = kpi.rate(st["t"], beta)
+        result["ay_max_mps2"] = float(np.max(np.abs(st["ay_mps2"])))
+        result["beta_max_deg"] = float(np.max(np.abs(beta))) * 180 / math.pi
+        result["beta_rate_max_degps"] = float(np.max(np.abs(beta_rate))) * 180 / math.pi
+        result["control"] = {"constraints": constraint_checks(st, decoded, beta, beta_rate)}
+        result["dtc_m"] = track["dtc_m"]["min"]
+        result["collision"] = track["collisions"] > 0
+        result["overshoot_pct"] = track["overshoot_pct"]["max"]
     elif info is None:
         notes.append("no complete SCN_INFO/SCN_REF/SCN_LEAD/SCN_BRAKE announcement in the trace: the control KPIs "
                      "(reference, DTC, step response) need the SCN frames; timing and signal KPIs only")
@@ -140,15 +162,27 @@ def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s
         notes.append("truth CSV has no per-wheel fx/fy/fz columns: no Kamm-circle KPIs")
     if plots_dir:
         try:
-            result["plots"], plot_notes = make_plots(Path(plots_dir), decoded, st, info, ctrl, friction, timing)
+            result["plots"], plot_notes = make_plots(Path(plots_dir), decoded, st, info, ctrl, friction, timing,
+                                                     track, result["health"])
         except OSError as exc:
             raise AnalyzeError(f"cannot write plots to {plots_dir}: {exc.strerror or exc}") from None
         notes.extend(plot_notes)
     return _clean(result)
 
 
-def make_plots(out, decoded, st, info, ctrl, friction, timing):
+def _ecu_health(path) -> list | None:
+    """The per-minute series of the ECU's summary JSON (ecu run --summary), if given."""
+    if not path:
+        return None
+    try:
+        return json.loads(Path(path).read_text()).get("health")
+    except (OSError, ValueError) as exc:
+        raise AnalyzeError(f"cannot read the ECU summary {path}: {exc}; pass the JSON `ecu run --summary` wrote") from None
+
+
+def make_plots(out, decoded, st, info, ctrl, friction, timing, track=None, health=None):
     from tools import plots
+    from tools import plots_endurance
     out.mkdir(parents=True, exist_ok=True)
     written, notes = [], []
     t_trig = ctrl["t_trigger_s"] if ctrl else None
@@ -158,7 +192,7 @@ def make_plots(out, decoded, st, info, ctrl, friction, timing):
                                       s["psi_ref"], st["yaw_rate_radps"], s["r_ref"], t_trig))
         written.append(plots.path(out / "path.png", st["x_m"], st["y_m"], st["yaw_rad"], s["y_ref"], info,
                                   s["dtc_index"], ctrl["dtc_m"], ctrl["collision"]))
-    elif st is not None:
+    elif st is not None and track is None:
         notes.append("tracking and path plots skipped: no scenario (SCN_*) frames, so no reference or lead")
     if st is not None:
         cmds = decoded.commands
@@ -180,6 +214,10 @@ def make_plots(out, decoded, st, info, ctrl, friction, timing):
     cyc, solve = timing["solve_series"]
     if len(cyc):
         written.append(plots.solve_time(out / "solve_time.png", cyc, solve, SOLVE_LIMIT_MS))
+    if track is not None:
+        written.append(plots_endurance.manoeuvres(out / "manoeuvres.png", track["list"]))
+    if health:
+        written.append(plots_endurance.health(out / "health.png", health))
     if len(timing["periods_ms"]):
         written.append(plots.period_histogram(out / "command_period.png", timing["periods_ms"],
                                               limits.ECU_CYCLE_S * 1000.0))
@@ -189,7 +227,8 @@ def make_plots(out, decoded, st, info, ctrl, friction, timing):
 def main(args) -> int:
     try:
         result = analyze(args.trace, getattr(args, "dbc", None), getattr(args, "truth", None),
-                         getattr(args, "plots", None), warmup_s=float(getattr(args, "warmup", None) or 0.0))
+                         getattr(args, "plots", None), warmup_s=float(getattr(args, "warmup", None) or 0.0),
+                         ecu_summary_path=getattr(args, "ecu_summary", None))
     except (AnalyzeError, ContractError) as exc:
         print(f"hil analyze: {exc}", file=sys.stderr)
         return 2

@@ -38,7 +38,7 @@ def peer(bus_spec: str, duration_s: float) -> int:
             _, values, _ = accepted
             if int(values["ecu_cycle"]) == 65535:   # end marker
                 break
-            bus.send(packer.pack("VEH_TIME", {"plant_step": int(values["ecu_cycle"]), "plant_dt": 0.001}))
+            bus.send(packer.pack("VEH_TIME", {"plant_step": int(values["ecu_cycle"]), "plant_dt": 0.001, "frame_seq": 0}))
             echoed += 1
     finally:
         bus.shutdown()

@@ -26,8 +26,8 @@ K_NOMINAL = logistic_slope_for_c2(5.0, 25.0, 3.5)
 
 def test_list_has_24_paper_runs_nominal_the_18_limit_runs_and_the_paper_fit_family():
     names = list_scenarios()
-    assert sorted(PAPER_RUNS + ["nominal"] + SET6_RUNS + PAPERFIT_RUNS) == names
-    assert len(names) == 25 + 18 + 24
+    assert sorted(PAPER_RUNS + ["nominal", "track"] + SET6_RUNS + PAPERFIT_RUNS) == names
+    assert len(names) == 25 + 18 + 24 + 1
 
 
 def test_set6_values_and_scaled_geometry():
@@ -76,7 +76,7 @@ def test_scenario_ids_unique_and_sets_match_names():
     ids = [i.scenario_id for i in infos.values()]
     assert len(set(ids)) == len(ids) and all(0 <= i <= 255 for i in ids)
     for name, info in infos.items():
-        expected = (0 if name == "nominal" else 5 if name == "prebrake" else 7 if name.startswith("paperfit_")
+        expected = (0 if name in ("nominal", "track") else 5 if name == "prebrake" else 7 if name.startswith("paperfit_")
                     else int(name[3]))
         assert info.set_id == expected, name
 

@@ -103,6 +103,7 @@ def state_arrays(decoded) -> dict | None:
     a["brake_torque_nm"] = np.array([v.brake_torque_nm for v in s], dtype=float).reshape(-1, 4)
     a["wheel_speed_radps"] = np.array([v.wheel_speed_radps for v in s], dtype=float).reshape(-1, 4)
     a["yaw_rad"] = np.unwrap(a["yaw_rad"])
+    a["frame_seq"] = np.array([v.frame_seq for v in s], dtype=int)   # the local road frame (a track re-bases it)
     return a
 
 

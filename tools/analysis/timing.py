@@ -51,15 +51,21 @@ def message_timing(decoded, contract) -> dict:
     return result
 
 
-def _increments(values) -> int:
-    v = np.asarray(values, dtype=float)
-    return int(np.sum(np.clip(np.diff(v), 0, None))) if v.size >= 2 else 0
+def _increments(values, modulo: int | None = None) -> int:
+    """Events counted by a cumulative counter between its first and last frame: increments modulo
+    2^length for a Rollover counter (DBC CounterMode), so a wrap is +1, never a negative or a huge
+    jump; rises only for any other (a saturated counter stops rising)."""
+    v = np.asarray(values, dtype=np.int64 if modulo else float)
+    if v.size < 2:
+        return 0
+    d = np.diff(v)
+    return int(np.sum(d % modulo)) if modulo else int(np.sum(np.clip(d, 0, None)))
 
 
 TAIL_MARGIN_S = limits.ECU_CYCLE_S    # an ECU cycle after the plant's last state sample still belongs to the run
 
 
-def ecu_timing(decoded, warmup_s: float) -> dict:
+def ecu_timing(decoded, warmup_s: float, contract=None) -> dict:
     """The ECU's timing over the run: from the first command (plus warmup_s) to one cycle after the
     plant's last state sample. What the ECU sent after that (a tail of FAULT cycles once the plant
     has stopped, from an ECU that was not told of the end) is counted apart, never in the statistics:
@@ -101,19 +107,22 @@ def ecu_timing(decoded, warmup_s: float) -> dict:
     out["wakeup_lateness_ms"] = stat([v["wakeup_lateness"] for v in timing_kept], 1000.0)
     out["max_lateness_ms"] = (decoded.timing[-1][1]["max_lateness"] * 1000.0) if decoded.timing else None
     # counters and modes over the whole run (the tail apart)
+    from dbc.codec import load_contract
+    rollover = (contract or load_contract()).rollover
     counters = [v for t, v in decoded.counters if t <= t_end]
     for key, signal in (("deadline_misses", "deadline_miss_count"), ("overruns", "overrun_count"),
                         ("fallback_cycles", "fallback_cycle_count"), ("stale_inputs", "stale_input_count"),
                         ("rejected_frames", "rejected_frame_count")):
-        out[key] = _increments([v[signal] for v in counters]) if counters else None
-    out["solver_failures"] = _increments([v["solver_failure_count"] for _, v in timing_run]) if timing_run else None
+        out[key] = _increments([v[signal] for v in counters], rollover.get(("ECU_COUNTERS", signal))) if counters else None
+    out["solver_failures"] = (_increments([v["solver_failure_count"] for _, v in timing_run],
+                                          rollover.get(("ECU_TIMING", "solver_failure_count"))) if timing_run else None)
     modes = Counter(int(v["ecu_mode"]) for _, v in status)
     out["mode_counts"] = {ECU_MODES[m] if m < len(ECU_MODES) else str(m): n for m, n in sorted(modes.items())}
     sstat = Counter(int(v["solver_status"]) for _, v in status)
     out["solver_status_counts"] = {SOLVER_STATUS[s] if s < len(SOLVER_STATUS) else str(s): n
                                    for s, n in sorted(sstat.items())}
     out["consecutive_misses_max"] = max((int(v["consecutive_misses"]) for _, v in status), default=None)
-    cyc = unwrap_counter([int(v["ecu_cycle"]) for _, v in status], 65536)
+    cyc = unwrap_counter([int(v["ecu_cycle"]) for _, v in status], rollover.get(("ECU_STATUS", "ecu_cycle"), 65536))
     out["cycles"] = int(len(status))
     out["ecu_cycle_first"] = int(cyc[0]) if cyc.size else None
     out["ecu_cycle_last"] = int(cyc[-1]) if cyc.size else None

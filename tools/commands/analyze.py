@@ -5,6 +5,8 @@ def add_subparser(sub):
     p.add_argument("--truth", default=None, help="plant ground-truth CSV for g-g and Kamm-circle KPIs")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plots", default=None, metavar="DIR", help="write PNG plots to DIR")
+    p.add_argument("--ecu-summary", default=None, metavar="FILE",
+                   help="the ECU's summary JSON (ecu run --summary): adds its per-minute RSS, CPU time, queue depths")
     p.add_argument("--warmup", type=float, default=0.0, metavar="S",
                    help="leave the first S seconds out of the ECU timing statistics")
     p.set_defaults(func=_run)
