@@ -181,8 +181,7 @@ def _ecu_health(path) -> list | None:
 
 
 def make_plots(out, decoded, st, info, ctrl, friction, timing, track=None, health=None):
-    from tools import plots
-    from tools import plots_endurance
+    from tools import plots, plots_endurance
     out.mkdir(parents=True, exist_ok=True)
     written, notes = [], []
     t_trig = ctrl["t_trigger_s"] if ctrl else None

@@ -16,6 +16,7 @@ from tools.commands import (
     identify,
     monitor,
     record,
+    soak,
     solver_bench,
     studies,
     timing_bench,
@@ -40,13 +41,14 @@ DESCRIPTION = """User tools of the HIL NMPC prototype.
   fault-campaign  the standard fault matrix through the gateway; table, results.json and a plot
   timing-bench  the demo N times: latency, period jitter, solve time per run, against the targets
   solver-bench  the C solver alone on a recorded closed-loop sequence: phase times, iterations, solution check
+  soak          the endurance run: the track for an hour (--duration) in real time; drift, wraps, memory
   bench         closed loop in one process against the plant model (no bus): solve times and KPIs
 
 Bus specs (--bus): socketcan:vcan0 | loopback[:PORT] | auto | interface=NAME,channel=CH[,bitrate=N]
 """
 
 COMMANDS = (demo, record, analyze, campaign, studies, identify, monitor, vcan, bus_check, dbc_report, faults, fault_campaign,
-            timing_bench, solver_bench, bench)
+            timing_bench, solver_bench, bench, soak)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -85,14 +85,15 @@ def run_session(bus_spec: str, scenario: str, controller: str, out_dir, lockstep
                 ecu_args=(), plant_args=(), record: bool = True, truth: bool = True,
                 plant_timeout_s: float = 120.0, kill_ecu_at_s: float | None = None,
                 faults: str | None = None, kill_bus_at_s: float | None = None, seed: int = 0,
-                from_scenario_start: bool = False, ecu_exit_wait_s: float = 0.0) -> dict:
+                from_scenario_start: bool = False, ecu_exit_wait_s: float = 0.0, on_poll=None) -> dict:
     """Run plant + ECU (+ recorder) to the end of the scenario. Returns paths and both summaries.
     `faults`: a fault spec (tools.faults) for the gateway between the ECU's bus and the plant's,
     with `seed`; None: one bus, no gateway.
     `kill_ecu_at_s` / `kill_bus_at_s`: test hooks, SIGKILL the ECU / the (plant-side) bus server
     this many wall seconds after the plant starts, or after its scenario starts with
     `from_scenario_start`. `ecu_exit_wait_s`: after the plant ends, give the ECU this long to end
-    on its own before SIGTERM (a bus that failed)."""
+    on its own before SIGTERM (a bus that failed). `on_poll(seconds since the plant started)`: called
+    about every 10 ms while the plant runs (progress of long runs)."""
     from ecu import codegen
     codegen.build(controller, progress=True)     # a no-op when cached; never inside the timed run
     out = Path(out_dir)
@@ -149,6 +150,8 @@ def run_session(bus_spec: str, scenario: str, controller: str, out_dir, lockstep
                         events["bus_kill_monotonic"] = time.monotonic()
                 if ecu.poll() is not None and "ecu_exit_monotonic" not in events:
                     events["ecu_exit_monotonic"] = time.monotonic()
+                if on_poll is not None:
+                    on_poll(now - t_plant)
                 time.sleep(0.01)
             events["plant_exit_monotonic"] = time.monotonic()
             deadline = time.monotonic() + ecu_exit_wait_s
