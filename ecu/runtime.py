@@ -60,6 +60,7 @@ HISTORY = 1 << 17                # per-cycle records kept (ring): 76 min at 35 m
 LOCKSTEP_IDLE_EXIT_S = 10.0      # lockstep: stop when the plant has been silent this long
 PLANT_GONE_EXIT_S = 5.0          # real time: stop (summary, rc 1) when the plant has been silent this long (model s)
 RSS_EVERY_CYCLES = 250           # resident-memory sample for the summary (memory must not grow)
+MODE_CHANGES_KEPT = 4096         # mode changes and RSS samples kept for the summary (bounded over any run length)
 MODE = {name: i for i, name in enumerate(messages.ECU_MODES)}
 STATUS = {name: i for i, name in enumerate(messages.SOLVER_STATUS)}
 
@@ -105,7 +106,10 @@ class History:
         self.n += 1
 
     def valid(self, name: str) -> np.ndarray:
+        """The finite values, oldest first (once the ring has wrapped, too: periods are diffs of these)."""
         column = self.data[name][: min(self.n, self.size)]
+        if self.n > self.size:
+            column = np.roll(column, -(self.n % self.size))
         return column[np.isfinite(column)]
 
 
@@ -166,7 +170,8 @@ class EcuRuntime:
     # --- helpers ------------------------------------------------------------------------------
     def _set_mode(self, mode: int, k: int):
         if mode != self.mode:
-            self.counters.mode_changes.append((k, messages.ECU_MODES[mode]))
+            if len(self.counters.mode_changes) < MODE_CHANGES_KEPT:
+                self.counters.mode_changes.append((k, messages.ECU_MODES[mode]))
             self.mode = mode
 
     def _send(self, frames):
@@ -391,7 +396,7 @@ class EcuRuntime:
     def _gc_in_slack(self, k: int, next_tick_s: float):
         if k % GC_EVERY_CYCLES == 0 and next_tick_s - time.monotonic() > GC_SLACK_S:
             gc.collect(0)
-        if k % RSS_EVERY_CYCLES == 0:
+        if k % RSS_EVERY_CYCLES == 0 and len(self.rss) < MODE_CHANGES_KEPT:
             self.rss.append(rt.rss_bytes())
 
     def run_realtime(self):

@@ -47,7 +47,7 @@ def report(run: dict, analysis: dict | None, duration_s: float) -> dict:
     ecu_rss = [r["rss_mb"] for r in health if r.get("rss_mb") is not None]
     track = (analysis or {}).get("track") or {}
     return {
-        "duration_s": duration_s, "scenario": run["scenario"], "controller": run["controller"], "bus": run["bus"],
+        "duration_s": duration_s, "scenario": Path(run["scenario"]).stem, "controller": run["controller"], "bus": run["bus"],
         "mode": "lockstep" if run["lockstep"] else "realtime",
         "cycles": ecu.get("cycles"), "deadline_misses": ecu.get("deadline_misses"),
         "fallback_cycles": ecu.get("fallback_cycles"), "fault_cycles": ecu.get("fault_cycles"),
@@ -73,7 +73,7 @@ def report(run: dict, analysis: dict | None, duration_s: float) -> dict:
 
 
 def soak(duration_s: float, out_dir, bus="auto", scenario="track", controller="planar", lockstep=False,
-         plots=True, progress=True) -> dict:
+         plots=True, progress=True, ecu_args=()) -> dict:
     from tqdm import tqdm
 
     from tools.analyze import analyze
@@ -95,7 +95,7 @@ def soak(duration_s: float, out_dir, bus="auto", scenario="track", controller="p
     timeout = duration_s + 300.0 if not lockstep else 4 * duration_s + 300.0
     try:
         run = run_session(bus, str(path), controller, out, lockstep=lockstep, truth=False, plant_timeout_s=timeout,
-                          on_poll=on_poll)
+                          on_poll=on_poll, ecu_args=tuple(ecu_args))
     finally:
         bar.close()
     if run["ecu"] is None or run["plant"] is None:
