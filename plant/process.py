@@ -274,9 +274,12 @@ class PlantProcess:
                 if time.monotonic() - last_progress > LOCKSTEP_COMMAND_TIMEOUT_S:
                     raise TimeoutError(f"lockstep: no valid ECU command for {LOCKSTEP_COMMAND_TIMEOUT_S:.0f} s; "
                                        f"is `ecu run --lockstep` on the same bus?")
-                if cycles == 0:   # the ECU may not have been listening yet: announce again (same plant_step)
+                # announce the sample again (same plant_step): the ECU may not have been listening yet, or may
+                # have voided it (its frames spread over more than the late-frame window on a loaded machine:
+                # seen once in a lockstep campaign run, which then stalled until LOCKSTEP_COMMAND_TIMEOUT_S)
+                if cycles == 0:
                     self.publish_scenario()
-                    self.publish_state()
+                self.publish_state()
                 continue
             last_progress = time.monotonic()
             self._set_plant_state("RUNNING")

@@ -134,6 +134,7 @@ def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s
         result["dtc_m"] = track["dtc_m"]["min"]
         result["collision"] = track["collisions"] > 0
         result["overshoot_pct"] = track["overshoot_pct"]["max"]
+        result["manoeuvres"], result["collisions"] = track["manoeuvres"], track["collisions"]
     elif info is None:
         notes.append("no complete SCN_INFO/SCN_REF/SCN_LEAD/SCN_BRAKE announcement in the trace: the control KPIs "
                      "(reference, DTC, step response) need the SCN frames; timing and signal KPIs only")

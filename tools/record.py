@@ -1,5 +1,7 @@
 """`hil record`: write every frame of a bus to a candump -L log (or any python-can format).
 
+The file is streamed (flushed every second, nothing kept in memory), so an hour of traffic,
+about 3 million frames or 140 MB of candump text, costs the recorder no memory.
 python-can's Logger picks the writer by extension (.log = candump -L via its canutils
 writer, .asc, .blf, .csv...), so `hil analyze` reads our traces and `candump -L vcan0`
 traces alike.
@@ -12,6 +14,14 @@ import time
 import can
 
 from dbc.bus import BusSpecError, open_bus
+
+FLUSH_S = 1.0          # the trace reaches the file at least this often (wall s)
+
+
+def _flush(writer) -> None:
+    fh = getattr(writer, "file", None)
+    if fh is not None:
+        fh.flush()
 
 
 def record(bus_spec: str, path: str, duration_s: float | None = None, ready=None) -> int:
@@ -32,14 +42,19 @@ def record(bus_spec: str, path: str, duration_s: float | None = None, ready=None
             if ready:
                 ready()
             end = time.monotonic() + duration_s if duration_s else None
+            next_flush = time.monotonic() + FLUSH_S
             while not stop and (end is None or time.monotonic() < end):
                 msg = bus.recv(0.1)
                 if msg is not None:
                     writer.on_message_received(msg)
                     count += 1
+                if time.monotonic() >= next_flush:   # streamed: a crash loses at most FLUSH_S of an hour's trace
+                    _flush(writer)
+                    next_flush += FLUSH_S
     finally:
         bus.shutdown()
-    print(f"recorded {count} frames to {path}", file=sys.stderr, flush=True)
+    from dbc.process import rss_bytes
+    print(f"recorded {count} frames to {path} (recorder RSS {rss_bytes() / 2 ** 20:.1f} MB)", file=sys.stderr, flush=True)
     return count
 
 

@@ -28,12 +28,18 @@ def _toml_value(value) -> str:
         return "true" if value else "false"
     if isinstance(value, (int, float)):
         return repr(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     return json.dumps(str(value))     # a JSON string is a valid TOML basic string
 
 
 def dump_toml(flat: dict) -> str:
-    """Flat key = value TOML (the scenario and parameter loaders accept top-level keys)."""
-    return "".join(f"{k} = {_toml_value(v)}\n" for k, v in flat.items())
+    """Key = value TOML (the scenario and parameter loaders accept top-level keys); a dict value is a
+    table after them (a track's [track])."""
+    text = "".join(f"{k} = {_toml_value(v)}\n" for k, v in flat.items() if not isinstance(v, dict))
+    for name, table in ((k, v) for k, v in flat.items() if isinstance(v, dict)):
+        text += f"\n[{name}]\n" + "".join(f"{k} = {_toml_value(v)}\n" for k, v in table.items())
+    return text
 
 
 def scenario_keys(name_or_path) -> dict:
@@ -170,6 +176,8 @@ def run_spec(spec: dict, run_dir: str, plant_timeout_s: float = 300.0) -> dict:
     name = spec["scenario"]["name"]
     try:
         scenario_path, params_path = materialise(spec, run_dir)
+        # a run of any length: the plant is given its scenario's duration twice over (lockstep under load), plus start-up
+        plant_timeout_s = max(plant_timeout_s, 2.0 * float(spec["scenario"].get("duration_s", 0.0)) + 120.0)
         plant_args = ["--params", str(params_path)] if params_path else []
         extra = {"faults": spec["faults"]} if spec.get("faults") is not None else {}
         # the ECU's calibration is chosen by HIL_ECU_CALIBRATION (ecu.calibration), which run_session's
