@@ -20,8 +20,14 @@ DEFINITIONS = {
     "beta": "beta = atan(vy / vx); beta rate by central differences on simulation time",
     "period_ms_*": "ECU_STEER_CMD to ECU_STEER_CMD on frame timestamps after the warm-up; p99_dev = p99 |period - 35 ms|",
     "latency_ms_*": "command (ECU_STEER_CMD completing a command pair) minus the latest complete state sample before it",
-    "deadline_misses/fallback_cycles": "sum of the increments of the ECU_COUNTERS counters over the trace "
-                                       "(= last - first while they do not saturate)",
+    "deadline_misses/fallback_cycles": "sum of the increments of the ECU_COUNTERS counters over the trace, taken "
+                                       "modulo 2^length (the counters roll over, DBC CounterMode): a wrap counts +1",
+    "track": "a trace with more than one local road frame (VEH_TIME.frame_seq): per manoeuvre (the samples of one frame, "
+             "against that frame's announcement) DTC and overshoot as above, a right lane change mirrored; their "
+             "distributions; dtc_m is then the smallest, overshoot_pct the largest, collision any",
+    "health": "per minute of simulation time: deadline misses and fallback cycles (counter increments), command-period "
+              "p99 |dev|, state-to-command latency p99, solve time p99; rss_mb, cpu_s, queue depths from the ECU's "
+              "summary (--ecu-summary); health_worst: the largest over full minutes",
     "tail_cycles/tail_fault_cycles": "ECU cycles (and FAULT cycles among them) more than one cycle after the plant's last "
                                      "state sample: counted apart, left out of every timing statistic and count",
     "jitter_ms_p99": "per message, p99 |period - DBC cycle time|",
