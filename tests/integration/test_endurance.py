@@ -99,4 +99,7 @@ def test_every_ecu_counter_crosses_its_rollover_and_the_analysis_counts_through_
         assert counted - before > modulo - int(raw[0]), (signal, counted)        # enough events to cross
         assert _wrapped(raw), signal                                           # it rolled over on the bus
         assert raw.min() >= 0 and raw.max() < modulo, signal
-        assert analysed == counted - before, (signal, analysed, counted)       # no negative, no huge jump
+        # no negative, no huge jump: exact for the counters that move only in a cycle; frames rejected after the
+        # ECU's last cycle (a few, as the plant stops) are in its summary but in no ECU_COUNTERS frame
+        late = 6 if signal == "rejected_frame_count" else 0
+        assert counted - before - late <= analysed <= counted - before, (signal, analysed, counted)

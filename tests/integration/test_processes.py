@@ -46,7 +46,8 @@ def test_plant_refuses_a_scenario_the_bus_cannot_carry(tmp_path):
     r = subprocess.run([sys.executable, "-m", "plant.cli", "run", "--bus", "virtual", "--scenario", scenario, "--lockstep"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
-    assert "does not fit the bus contract" in r.stderr and "duration" in r.stderr
+    # 90 s at 90 km/h is 2250 m: past VEH_POSE.x (the duration itself fits SCN_BRAKE.duration, 11.6 h)
+    assert "position range" in r.stderr and "make it a track" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
 
 
