@@ -44,7 +44,7 @@ def format_summary(r: dict) -> str:
               f"ECU cycle_latency p99 {fmt(r['cycle_latency_ms_p99'])} ms, input_age p99 {fmt(r['input_age_ms_p99'])} ms",
               f"  solve time p50 {fmt(r['solve_ms_p50'])} / p99 {fmt(r['solve_ms_p99'])} / max {fmt(r['solve_ms_max'])} ms"]
     lines.append("")
-    if r["scenario"] and r["control"]:
+    if r["scenario"] and r["control"] and not r.get("track"):
         c = r["control"]
         lines += [f"control (from the trigger at t = {fmt(c.get('t_trigger_s'), '.2f')} s, simulation time):",
                   f"  DTC {fmt(r['dtc_m'])} m, collision {fmt(r['collision'])}, D_off {fmt(r['d_off_m'])} m, "
@@ -59,6 +59,18 @@ def format_summary(r: dict) -> str:
     elif r["control"]:
         lines.append(f"signals: a_y max {fmt(r['ay_max_mps2'], '.2f')} m/s^2, beta max {fmt(r['beta_max_deg'], '.2f')} "
                      f"deg, beta rate max {fmt(r['beta_rate_max_degps'], '.1f')} deg/s")
+    tr = r.get("track")
+    if tr:
+        d, o = tr["dtc_m"], tr["overshoot_pct"]
+        lines += [f"track: {tr['manoeuvres']} manoeuvres ({tr['by_direction']['left']} left, {tr['by_direction']['right']} right) "
+                  f"in {tr['segments']} frames, {tr['collisions']} collisions",
+                  f"  DTC min {fmt(d['min'])} / p50 {fmt(d['p50'])} / max {fmt(d['max'])} m; "
+                  f"overshoot p50 {fmt(o['p50'], '.2f')} / max {fmt(o['max'], '.2f')} %"]
+    hw = r.get("health_worst") or {}
+    if len(r.get("health") or []) > 1:
+        lines.append(f"per minute ({len(r['health'])}): worst deadline misses {fmt(hw.get('deadline_misses'), 'd')}, "
+                     f"period p99 |dev| {fmt(hw.get('period_ms_p99_dev'))} ms, latency p99 {fmt(hw.get('latency_ms_p99'))} ms, "
+                     f"solve p99 {fmt(hw.get('solve_ms_p99'))} ms (JSON 'health', plot health.png)")
     cons = (r["control"] or {}).get("constraints")
     if cons:
         over = [f"{k} (max {v['max']:.1f} > {v['limit']:.1f}, {v['samples_over']} samples)" for k, v in cons.items()
