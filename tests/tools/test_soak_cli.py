@@ -17,3 +17,14 @@ def test_the_soak_writes_a_copy_of_the_track_with_its_duration(tmp_path):
     path = track_file("track", 90.0, tmp_path)
     sc = load_scenario(path)
     assert sc.duration_s == 90.0 and sc.track == load_scenario("track").track
+
+
+def test_a_campaign_run_of_a_track_keeps_its_track_table(tmp_path):
+    """The campaign writes each run's scenario file from its spec (tools/runspec.py): a track's
+    [track] table and lists survive, so a campaign can run a track of any length."""
+    from plant.scenario import load_scenario
+    from tools.runspec import make_spec, materialise
+    spec = make_spec("track", "planar", {"duration_s": 7200.0})
+    path, _ = materialise(spec, tmp_path)
+    sc = load_scenario(path)
+    assert sc.duration_s == 7200.0 and sc.track == load_scenario("track").track
