@@ -11,6 +11,7 @@ dead reckoning of the pose, zero-order hold of the rest) over at most MAX_PREDIC
 
 import math
 from dataclasses import dataclass
+from enum import IntEnum
 
 from dbc.codec import Packer
 from dbc.contract import ScenarioInfo, VehicleState
@@ -20,8 +21,30 @@ STATE_MESSAGES = ("VEH_TIME", "VEH_DYN", "VEH_POSE", "VEH_STEER_ACC", "VEH_BRAKE
 SCENARIO_MESSAGES = ("SCN_INFO", "SCN_REF", "SCN_LEAD", "SCN_BRAKE")
 COMMAND_MESSAGES = ("ECU_BRAKE_CMD", "ECU_STEER_CMD")   # the steer frame completes a cycle's command
 ECU_TELEMETRY_MESSAGES = ("ECU_STATUS", "ECU_COUNTERS", "ECU_TIMING", "ECU_REF")
-ECU_MODES = ("INIT", "ACTIVE", "FALLBACK", "FAULT")
-SOLVER_STATUS = ("OK", "MAX_ITER", "QP_FAIL", "NON_FINITE", "INFEASIBLE", "NOT_RUN", "TIMEOUT", "INJECTED_FAIL")
+
+
+class EcuMode(IntEnum):
+    """ECU_STATUS.ecu_mode (the DBC's value table; docs/timing.md §3)."""
+    INIT = 0
+    ACTIVE = 1
+    FALLBACK = 2
+    FAULT = 3
+
+
+class BusSolverStatus(IntEnum):
+    """ECU_STATUS.solver_status (the DBC's value table); ecu.controller.SolveStatus maps onto it."""
+    OK = 0
+    MAX_ITER = 1
+    QP_FAIL = 2
+    NON_FINITE = 3
+    INFEASIBLE = 4
+    NOT_RUN = 5
+    TIMEOUT = 6
+    INJECTED_FAIL = 7
+
+
+ECU_MODES = tuple(m.name for m in EcuMode)
+SOLVER_STATUS = tuple(s.name for s in BusSolverStatus)
 PLANT_STATUS_MESSAGE = "PLANT_STATUS"
 PLANT_STATES = ("WAITING", "RUNNING", "ENDED")      # PLANT_STATUS.plant_state
 PLANT_END_REPEATS = 3                                 # ENDED goes out this many times, 10 ms apart (one may be lost)

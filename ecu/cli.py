@@ -67,8 +67,41 @@ def build_parser():
 
 
 def _run(args) -> int:
-    from ecu import runtime
-    return runtime.main(args)
+    """`ecu run`: load the solver, open the bus, run the cycles (ecu.runtime), print the summary."""
+    from dbc.bus import BusSpecError, ResilientBus
+    from dbc.process import emit_summary, stop_on_signals
+    from ecu.controller import Controller  # args.controller is one of CONTROLLERS (choices)
+    from ecu.runtime import EcuRuntime
+    from ecu.worker import Injection
+    try:
+        controller = Controller.load(args.controller, build_if_missing=True, progress=True)
+    except (OSError, RuntimeError) as exc:
+        print(f"ecu run: no {args.controller} solver: {str(exc).splitlines()[0]}; run `ecu build {args.controller}` "
+              f"where the cache ({exc.filename if isinstance(exc, OSError) and exc.filename else 'HIL_CACHE_DIR'}) is writable",
+              file=sys.stderr)
+        return 2
+    try:
+        bus = ResilientBus(args.bus, who="ecu", give_up_s=args.bus_give_up_s)
+    except BusSpecError as exc:
+        print(f"ecu run: {exc}", file=sys.stderr)
+        return 2
+    injection = Injection(delay_s=args.inject_delay_ms / 1e3, delay_every=args.inject_delay_every,
+                          fail_every=args.inject_failure_every, start=args.inject_start, count=args.inject_count)
+    runtime = EcuRuntime(bus, controller, lockstep=args.lockstep, injection=injection,
+                         send_deadline_s=args.send_deadline_ms / 1e3, send_slot_s=args.send_slot_ms / 1e3,
+                         prefetch_lead_s=args.prefetch_lead_ms / 1e3, speculate_lead_s=args.speculate_lead_ms / 1e3,
+                         max_cycles=args.cycles,
+                         time_dilation=args.time_dilation, stay_after_end=args.stay_after_end)
+
+    stop_on_signals(runtime)
+    print(f"ecu: {args.controller} on {args.bus} ({'lockstep' if args.lockstep else 'real time, 35 ms'})",
+          file=sys.stderr, flush=True)
+    try:
+        summary = runtime.run(rt_priority=args.rt_priority, cpus=args.cpu)
+    finally:
+        bus.shutdown()
+    emit_summary(summary, args.summary)
+    return 1 if summary["stop_reason"] or bus.down else 0
 
 
 def _controller(name: str) -> str:

@@ -25,22 +25,64 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from enum import IntEnum
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from dbc import limits
 from dbc.contract import ScenarioInfo, VehicleState
+from dbc.messages import BusSolverStatus
 from ecu import calibration, codegen, online
 from ecu import layout as L
 from ecu.csolver import SolverLibrary
 from ecu.layout import CONTROLLERS
 
-__all__ = ["Controller", "SolveResult", "CONTROLLERS", "STATUS_TEXT"]
+__all__ = ["Controller", "SolveResult", "RawSolve", "SolveStatus", "CONTROLLERS", "STATUS_TEXT"]
 
-# status codes of SolveResult.status: 0..3 are HPIPM's own (hpipm_status), the rest ours
-STATUS_TEXT = {0: "success", 1: "QP max iterations", 2: "QP min step", 3: "QP NaN",
-               10: "solver returned an error", 11: "non-finite plan"}
+
+class SolveStatus(IntEnum):
+    """SolveResult.status: 0..3 are HPIPM's own (hpipm_status), the rest ours."""
+    OK = 0
+    QP_MAX_ITER = 1
+    QP_MIN_STEP = 2
+    QP_NAN = 3
+    QP_INCONSISTENT_EQ = 4
+    SOLVER_ERROR = 10         # a C call returned an error with the QP's status still 0
+    NON_FINITE_PLAN = 11      # the QP converged, but its step or cost is not finite
+
+    @classmethod
+    def of(cls, rc: int, qp_status: int) -> SolveStatus:
+        """The status of a feedback whose C calls returned `rc` and HPIPM `qp_status`."""
+        if rc != 0 and qp_status == 0:
+            return cls.SOLVER_ERROR
+        return cls(qp_status) if qp_status in cls._value2member_map_ else cls.SOLVER_ERROR
+
+    @property
+    def bus_status(self) -> BusSolverStatus:
+        """The DBC's ECU_STATUS.solver_status for this status (the one place they are mapped)."""
+        return _BUS_STATUS[self]
+
+
+_BUS_STATUS = {SolveStatus.OK: BusSolverStatus.OK, SolveStatus.QP_MAX_ITER: BusSolverStatus.MAX_ITER,
+               SolveStatus.QP_MIN_STEP: BusSolverStatus.QP_FAIL, SolveStatus.QP_NAN: BusSolverStatus.NON_FINITE,
+               SolveStatus.QP_INCONSISTENT_EQ: BusSolverStatus.QP_FAIL,
+               SolveStatus.SOLVER_ERROR: BusSolverStatus.QP_FAIL, SolveStatus.NON_FINITE_PLAN: BusSolverStatus.NON_FINITE}
+STATUS_TEXT = {SolveStatus.OK: "success", SolveStatus.QP_MAX_ITER: "QP max iterations", SolveStatus.QP_MIN_STEP: "QP min step",
+               SolveStatus.QP_NAN: "QP NaN", SolveStatus.QP_INCONSISTENT_EQ: "QP inconsistent equalities",
+               SolveStatus.SOLVER_ERROR: "solver returned an error",
+               SolveStatus.NON_FINITE_PLAN: "non-finite plan"}
+
+
+class RawSolve(NamedTuple):
+    """What solve_c() returns: the C calls' codes and times, before finish() builds the plan."""
+    rc: int                   # the C functions' return code (0: ran)
+    qp_status: int            # HPIPM's status (SolveStatus 0..3)
+    qp_iterations: int        # HPIPM IPM iterations
+    sqp_iterations: int
+    solve_time_s: float       # preparation + feedback
+    feedback_time_s: float
 
 # a straight run, no lead, no pre-braking: for warm-up solves and for x_0 alone (it reads no scenario)
 _NEUTRAL_SCENARIO = ScenarioInfo(scenario_id=0, set_id=0, speed_set_mps=20.0, mu_nominal=0.9, wind_speed_mps=0.0,
@@ -52,7 +94,7 @@ _NEUTRAL_SCENARIO = ScenarioInfo(scenario_id=0, set_id=0, speed_set_mps=20.0, mu
 @dataclass
 class SolveResult:
     ok: bool                  # feasible and finite: this plan is now the one commands come from
-    status: int               # STATUS_TEXT
+    status: SolveStatus
     iterations: int           # SQP iterations
     qp_iterations: int        # HPIPM IPM iterations, summed over the SQP iterations
     cost: float               # objective at the last linearisation point
@@ -230,11 +272,10 @@ class Controller:
         self.prepare(state, scenario)
         return self.finish(self.solve_c(state, scenario))
 
-    def solve_c(self, state: VehicleState, scenario: ScenarioInfo) -> tuple:
+    def solve_c(self, state: VehicleState, scenario: ScenarioInfo) -> RawSolve:
         """Feedback phase (at the tick): x_0 of this snapshot pins the first block of the step,
         HPIPM solves the prepared QP (prepares first if nothing is prepared; returns the
-        speculation's answer if it was for this snapshot). Returns (rc, qp status, qp
-        iterations, SQP iterations, prep + feedback time, feedback time)."""
+        speculation's answer if it was for this snapshot)."""
         spec, self._speculation = self._speculation, None
         if (spec is not None and self._prepared and spec[0] is state and spec[1] is scenario
                 and (spec[2] is None) == (self._issued_tb is None)
@@ -245,11 +286,11 @@ class Controller:
         if not self._prepared:
             self.prepare(state, scenario)
             if not self._prepared:
-                return 10, 0, 0, 1, self._prep_time_s, 0.0     # prep failed: no QP on its outputs
+                return RawSolve(1, 0, 0, 1, self._prep_time_s, 0.0)     # prep's C call failed: no QP on its outputs
         self._prepared = False
         return self._feedback(state, scenario)
 
-    def _feedback(self, state: VehicleState, scenario: ScenarioInfo) -> tuple:
+    def _feedback(self, state: VehicleState, scenario: ScenarioInfo) -> RawSolve:
         c, nx = self._c, self.layout.nx
         x0 = self._load_inputs(state, scenario, with_parameters=False)
         if state is not self._grad_inputs[0] or scenario is not self._grad_inputs[1]:
@@ -261,9 +302,9 @@ class Controller:
         np.subtract(x0, c.w0[:nx], out=c.dlbx[:nx])
         c.dubx[:nx] = c.dlbx[:nx]
         rc, qp_status, qp_iter, dt = c.run_qp()
-        return rc, qp_status, qp_iter, 1, self._prep_time_s + dt, dt
+        return RawSolve(rc, qp_status, qp_iter, 1, self._prep_time_s + dt, dt)
 
-    def first_command(self, raw: tuple):
+    def first_command(self, raw: RawSolve):
         """(road_wheel_angle_cmd_rad, brake torques [N m] array) of step 1 of the QP solve_c()
         just returned, or None when it is not usable (the same test as finish())."""
         c, lay = self._c, self.layout
@@ -277,22 +318,21 @@ class Controller:
         tb = (c.w0[i + 11:i + 15] + c.dw[i + 11:i + 15]) * L.TORQUE_SCALE_NM
         return angle, np.clip(tb, 0.0, limits.BRAKE_TORQUE_MAX_NM)
 
-    def _usable(self, raw: tuple) -> bool:
+    def _usable(self, raw: RawSolve) -> bool:
         c = self._c
-        return raw[0] == 0 and raw[1] == 0 and bool(np.isfinite(c.dw).all()) and math.isfinite(c.f[0])
+        return raw.rc == 0 and raw.qp_status == 0 and bool(np.isfinite(c.dw).all()) and math.isfinite(c.f[0])
 
-    def finish(self, raw: tuple) -> SolveResult:
+    def finish(self, raw: RawSolve) -> SolveResult:
         """The SolveResult of the step solve_c() returned: the new iterate w0 + dw, the plan
         and the warm start of the next cycle."""
-        rc, qp_status, qp_iter, sqp_iter, dt, dt_feedback = raw
         lay, c, nx = self.layout, self._c, self.layout.nx
         np.add(c.w0, c.dw, out=c.x)
         c.lbx[:nx] = c.w0[:nx] + c.dlbx[:nx]         # the NLP's bounds with x_0 pinned, for tests and tools
         c.ubx[:nx] = c.lbx[:nx]
-        status = 10 if rc != 0 and qp_status == 0 else qp_status
-        if status == 0 and not self._usable(raw):
-            status = 11
-        ok = status == 0
+        status = SolveStatus.of(raw.rc, raw.qp_status)
+        if status == SolveStatus.OK and not self._usable(raw):
+            status = SolveStatus.NON_FINITE_PLAN
+        ok = status == SolveStatus.OK
         X, U = lay.split(c.x.copy())
         if ok:
             self._plan_x, self._plan_u = X, U
@@ -313,8 +353,8 @@ class Controller:
         if lay.has_brakes:
             Xo[:, 7:15] *= L.TORQUE_SCALE_NM
             Uo[:, 1:5] *= L.TORQUE_SCALE_NM
-        return SolveResult(ok=ok, status=int(status), iterations=int(sqp_iter), qp_iterations=int(qp_iter),
-                           cost=float(c.f[0]), solve_time_s=dt, feedback_time_s=dt_feedback, plan_x=Xo, plan_u=Uo,
+        return SolveResult(ok=ok, status=status, iterations=int(raw.sqp_iterations), qp_iterations=int(raw.qp_iterations),
+                           cost=float(c.f[0]), solve_time_s=raw.solve_time_s, feedback_time_s=raw.feedback_time_s, plan_x=Xo, plan_u=Uo,
                            plan_slack=U[:, lay.nc:].copy())
 
     def command(self, steps_ahead: int = 1):
@@ -351,7 +391,7 @@ class Controller:
             rc_qp, qs, qi, dt = c.run_qp()
             qp_total += qi
             t_total += dt_prep + dt
-            raw = (rc or rc_qp, qs, qp_total, n_iter, t_total, dt)
+            raw = RawSolve(rc or rc_qp, qs, qp_total, n_iter, t_total, dt)
             np.add(c.w0, c.dw, out=c.x)
             if not self._usable(raw):
                 break

@@ -33,7 +33,7 @@ class Injection:
 @dataclass
 class Outcome:
     job: int
-    result: object            # ecu.controller.SolveResult or None when refused
+    result: object            # ecu.controller.SolveResult, None when refused before the C call
     plan: np.ndarray | None   # (N, 5): road-wheel angle and four brake torques for steps 1..N
     error: str | None
     injected_failure: bool
@@ -55,9 +55,9 @@ def plan_commands(plan_x: np.ndarray, has_brakes: bool) -> np.ndarray:
 class SolverWorker:
     def __init__(self, controller, injection: Injection | None = None, history: int = 1 << 17, deliver=None):
         self.controller = controller
-        # deliver(job, angle_rad, brake_nm) -> monotonic send time or None: called in the worker
-        # thread with a feasible command as soon as the C call returns, before the plan and the
-        # warm start are built, so the runtime can hand it to the bus without a thread hand-over
+        # deliver(job, angle_rad, brake_nm) -> monotonic send time or None (ecu.output.OutputSlot.deliver):
+        # called in the worker thread with a feasible command as soon as the C call returns, before
+        # the plan and the warm start are built, so it reaches the bus without a thread hand-over
         self.deliver = deliver
         # wall time of every finished C solve (preparation + feedback) and of its feedback
         # phase alone (the part after the tick), late ones included (fixed size: no growth)

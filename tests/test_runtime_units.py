@@ -99,14 +99,14 @@ def test_injection_schedule():
 
 
 def test_speculation_reruns_on_each_snapshot_that_comes_in_before_the_stop(monkeypatch):
-    """EcuRuntime._speculate_until: one speculation on the latest snapshot, one more on each
+    """RealTimeRunner.speculate_until: one speculation on the latest snapshot, one more on each
     newer snapshot until the stop time, none after a refused (stale, reset) state. Stand-ins
     for the inputs and the worker: what is tested is the loop's policy."""
     from types import SimpleNamespace
 
     import numpy as np
 
-    from ecu.runtime import EcuRuntime
+    from ecu.runtime import EcuRuntime, RealTimeRunner
 
     class Inputs:
         def __init__(self, arrivals):
@@ -133,16 +133,17 @@ def test_speculation_reruns_on_each_snapshot_that_comes_in_before_the_stop(monke
 
     S = {n: SimpleNamespace(name=n, brake_torque_nm=(1.0, 2.0, 0.0, 0.0)) for n in ("s0", "s1", "s2")}
     rt = EcuRuntime.__new__(EcuRuntime)
+    runner = RealTimeRunner(rt)
     rt.sent_brake, rt.need_reset = np.array([1.0, 2.0, 0.0, 0.0]), False
     rt.inputs, rt.worker = Inputs([(S["s1"], "sc"), (S["s2"], "sc")]), Worker()
-    rt._speculate_until(float("inf"))
+    runner.speculate_until(float("inf"))
     assert [c[0] for c in rt.worker.calls] == ["s0", "s1", "s2"]
     assert all(c[2] == (1.0, 2.0, 0.0, 0.0) for c in rt.worker.calls)
     rt.worker, rt.inputs = Worker(), Inputs([(S["s1"], "sc")])
-    rt._speculate_until(0.0)                   # the stop time has passed: the latest snapshot only
+    runner.speculate_until(0.0)                   # the stop time has passed: the latest snapshot only
     assert [c[0] for c in rt.worker.calls] == ["s0"]
     rt.worker, rt.inputs, rt.need_reset = Worker(), Inputs([(S["s1"], "sc")]), True
-    rt._speculate_until(float("inf"))          # a reset is due: the tick prepares afresh, nothing ahead
+    runner.speculate_until(float("inf"))          # a reset is due: the tick prepares afresh, nothing ahead
     assert rt.worker.calls == []
     # the gate released the brakes (lost commands): the applied torques are far below the sent ones,
     # so the rate limits start from VEH_BRAKE; a small gap (actuator lag) leaves the sent ones
@@ -150,7 +151,7 @@ def test_speculation_reruns_on_each_snapshot_that_comes_in_before_the_stop(monke
     rt.sent_brake = np.array([3000.0, 3000.0, 900.0, 900.0])
     released = SimpleNamespace(name="r", brake_torque_nm=(100.0, 2500.0, 0.0, 850.0))
     rt.inputs = Inputs([(released, "sc")])
-    rt._speculate_until(float("inf"))
+    runner.speculate_until(float("inf"))
     assert rt.worker.calls[0][2] == (1.0, 2.0, 0.0, 0.0)      # s0: its applied torques are far below the sent ones too
     assert rt.worker.calls[1][2] == (100.0, 2500.0, 0.0, 850.0)
 
@@ -234,3 +235,67 @@ def test_a_receive_thread_that_dies_is_reported_and_turns_the_ecu_to_fault(capsy
     rt = EcuRuntime.__new__(EcuRuntime)
     rt.bus, rt.inputs = DyingBus(), monitor
     assert rt._bus_fault() == monitor.error
+
+
+class _RecordingBus:
+    def __init__(self):
+        self.sent = []
+
+    def send(self, frame):
+        self.sent.append((frame, __import__("time").monotonic()))
+
+
+def test_the_solver_thread_sends_through_an_open_slot_at_its_instant_and_never_after_it_closed():
+    import time as _time
+
+    from ecu.output import FrameWriter, OutputSlot
+
+    bus = _RecordingBus()
+    slot = OutputSlot(FrameWriter(bus), lambda k, angle, brake: [("cmd", k, angle, tuple(brake))])
+    at = _time.monotonic() + 0.02
+    slot.open(7, at)
+    assert slot.deliver(6, 0.1, (0.0,) * 4) is None          # an older job's command: not this cycle's
+    sent = slot.deliver(7, 0.1, (1.0, 2.0, 3.0, 4.0))
+    assert sent >= at and bus.sent[0][0] == ("cmd", 7, 0.1, (1.0, 2.0, 3.0, 4.0)) and bus.sent[0][1] >= at
+    assert slot.close(7) is True                             # the solver thread took it
+    assert slot.deliver(7, 0.1, (0.0,) * 4) is None          # once per cycle
+    slot.open(8, _time.monotonic())
+    assert slot.close(8) is False                            # deadline: nothing from the solver thread
+    assert slot.deliver(8, 0.1, (0.0,) * 4) is None and len(bus.sent) == 1    # too late: dropped
+
+
+def test_closing_the_slot_does_not_wait_for_a_command_waiting_for_its_instant():
+    """The lock guards the slot's fields only: while the solver thread waits for the send
+    instant, the scheduler's close() returns at once (and learns the command is taken)."""
+    import threading
+    import time as _time
+
+    from ecu.output import FrameWriter, OutputSlot
+
+    bus = _RecordingBus()
+    slot = OutputSlot(FrameWriter(bus), lambda k, angle, brake: [k])
+    slot.open(1, _time.monotonic() + 0.3)
+    worker = threading.Thread(target=slot.deliver, args=(1, 0.0, (0.0,) * 4))
+    worker.start()
+    while slot._taken != 1:
+        _time.sleep(0.001)
+    t = _time.monotonic()
+    assert slot.close(1) is True
+    assert _time.monotonic() - t < 0.05 and bus.sent == []   # closed while the command still waits
+    worker.join()
+    assert [f for f, _ in bus.sent] == [1]
+
+
+def test_solver_statuses_map_onto_the_bus_value_table_in_one_place():
+    from dbc.messages import BusSolverStatus
+    from ecu.controller import STATUS_TEXT, SolveStatus
+
+    assert SolveStatus.of(0, 0) is SolveStatus.OK and SolveStatus.of(1, 0) is SolveStatus.SOLVER_ERROR
+    assert SolveStatus.of(0, 1) is SolveStatus.QP_MAX_ITER and SolveStatus.of(1, 3) is SolveStatus.QP_NAN
+    assert SolveStatus.of(0, 99) is SolveStatus.SOLVER_ERROR          # a status HPIPM may add later
+    assert {s: s.bus_status for s in SolveStatus} == {
+        SolveStatus.OK: BusSolverStatus.OK, SolveStatus.QP_MAX_ITER: BusSolverStatus.MAX_ITER,
+        SolveStatus.QP_MIN_STEP: BusSolverStatus.QP_FAIL, SolveStatus.QP_NAN: BusSolverStatus.NON_FINITE,
+        SolveStatus.QP_INCONSISTENT_EQ: BusSolverStatus.QP_FAIL, SolveStatus.SOLVER_ERROR: BusSolverStatus.QP_FAIL,
+        SolveStatus.NON_FINITE_PLAN: BusSolverStatus.NON_FINITE}
+    assert set(STATUS_TEXT) == set(SolveStatus)

@@ -66,3 +66,15 @@ def test_missing_or_broken_dbc_gives_one_line_error(tmp_path):
     with pytest.raises(ContractError) as err:
         Contract(bad)
     assert "\n" not in str(err.value)
+
+
+def test_the_mode_and_status_enums_are_the_dbcs_value_tables():
+    from dbc.messages import PLANT_STATES, BusSolverStatus, EcuMode
+    db = cantools.database.load_file(str(DBC_PATH), strict=True)
+
+    def table(message, signal):
+        return {int(value): str(name) for value, name in db.get_message_by_name(message).get_signal_by_name(signal).choices.items()}
+
+    assert table("ECU_STATUS", "ecu_mode") == {m.value: m.name for m in EcuMode}
+    assert table("ECU_STATUS", "solver_status") == {s.value: s.name for s in BusSolverStatus}
+    assert table("PLANT_STATUS", "plant_state") == dict(enumerate(PLANT_STATES))
