@@ -27,7 +27,7 @@ DEFINITIONS = {
              "distributions; dtc_m is then the smallest, overshoot_pct the largest, collision any",
     "health": "per minute of simulation time: deadline misses and fallback cycles (counter increments), command-period "
               "p99 |dev|, state-to-command latency p99, solve time p99; rss_mb, cpu_s, queue depths from the ECU's "
-              "summary (--ecu-summary); health_worst: the largest over full minutes",
+              "summary (--ecu-summary); health_worst: the largest over the minutes, the last partial one included",
     "tail_cycles/tail_fault_cycles": "ECU cycles (and FAULT cycles among them) more than one cycle after the plant's last "
                                      "state sample: counted apart, left out of every timing statistic and count",
     "jitter_ms_p99": "per message, p99 |period - DBC cycle time|",

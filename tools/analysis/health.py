@@ -60,6 +60,6 @@ def minute_series(decoded, st, rollover: dict, ecu_health: list | None = None) -
 
 
 def worst(rows: list, key: str):
-    values = [r[key] for r in rows if r.get(key) is not None and not r.get("partial")] or \
-             [r[key] for r in rows if r.get(key) is not None]
+    """The largest value over the minutes, the last (partial) one included: a miss in it counts."""
+    values = [r[key] for r in rows if r.get(key) is not None]
     return max(values) if values else None
