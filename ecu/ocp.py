@@ -82,19 +82,46 @@ def _path_rows(lay: L.Layout, aux, x, u, p, veh: Vehicle):
     return [rows[name] - u[lay.nc + slack] for name, slack in lay.path]
 
 
-def _stage_residuals(lay: L.Layout, x, p, k, w: dict, scale=1.0, y_weight=None):
+def stage_refs(p, k: int) -> tuple:
+    """(y_ref, psi_ref, r_ref, vx_ref, vx_weight) of stage k = 1..N from the online data."""
+    return tuple(p[off + k - 1] for off in (L.P_YREF, L.P_PSIREF, L.P_RREF, L.P_VXREF, L.P_VXW))
+
+
+def stage_residuals(lay: L.Layout, x, refs, w: dict, scale=1.0, y_weight=None):
+    """The least-squares residuals on the state of one stage k >= 1 (refs = stage_refs(p, k))."""
+    yref, psiref, rref, vxref, vxw = refs
     wy = w["y"] if y_weight is None else y_weight
-    res = [ca.sqrt(wy * scale) * (x[5] - p[L.P_YREF + k - 1]),
-           ca.sqrt(w["psi"] * scale) * (x[3] - p[L.P_PSIREF + k - 1]),
-           ca.sqrt(w["yaw_rate"] * scale) * (x[2] - p[L.P_RREF + k - 1]),
+    res = [ca.sqrt(wy * scale) * (x[5] - yref),
+           ca.sqrt(w["psi"] * scale) * (x[3] - psiref),
+           ca.sqrt(w["yaw_rate"] * scale) * (x[2] - rref),
            ca.sqrt(w["road_wheel_angle"] * scale) * x[6],
            ca.sqrt(w["vy"] * scale) * x[1],
-           ca.sqrt(p[L.P_VXW + k - 1] * scale) * (x[0] - p[L.P_VXREF + k - 1])]
+           ca.sqrt(vxw * scale) * (x[0] - vxref)]
     if lay.has_brakes:
         kn = L.TORQUE_SCALE_NM  # weights are per (N m)^2, states in kN m
         res += [ca.sqrt(w["brake_torque_act"] * scale) * kn * x[7 + j] for j in range(4)]
         res += [ca.sqrt(w["brake_torque_cal"] * scale) * kn * x[11 + j] for j in range(4)]
     return res
+
+
+def control_residuals(lay: L.Layout, u, w: dict, tun: Tuning):
+    """The residuals on the controls and slacks of one stage k = 0..N-1."""
+    res = [ca.sqrt(w["road_wheel_rate"]) * u[0]]
+    if lay.has_brakes:
+        res += [ca.sqrt(w["brake_torque_rate"]) * L.TORQUE_SCALE_NM * u[1 + j] for j in range(4)]
+    res.append(ca.sqrt(tun.soft_l2) * u[lay.nc:])
+    return res
+
+
+def stage_linear_cost(lay: L.Layout, x, u, w: dict, tun: Tuning, with_state: bool):
+    """The linear cost terms of one stage: the slack's exact penalty, and for k >= 1 the
+    linear brake cost (it makes Tb_cal >= 0 a strongly active bound when braking does not
+    pay; a purely quadratic cost has a zero multiplier there and the IPM then parks the
+    torque ~tol above zero instead of at it)."""
+    lin = tun.soft_l1 * ca.sum1(u[lay.nc:])
+    if lay.has_brakes and with_state:
+        lin = lin + w["brake_torque_l1"] * L.TORQUE_SCALE_NM * ca.sum1(x[11:15])
+    return lin
 
 
 def build_nlp(name: str, veh: Vehicle | None = None, tun: Tuning | None = None):
@@ -122,19 +149,10 @@ def build_nlp(name: str, veh: Vehicle | None = None, tun: Tuning | None = None):
         g.append(X[k + 1] - F(X[k], U[k], P))
         if k > 0:
             g.append(path(X[k], U[k], P))
-            res += _stage_residuals(lay, X[k], P, k, w)
-        res.append(ca.sqrt(w["road_wheel_rate"]) * U[k][0])
-        if lay.has_brakes:
-            res += [ca.sqrt(w["brake_torque_rate"]) * L.TORQUE_SCALE_NM * U[k][1 + j] for j in range(4)]
-        sl = U[k][lay.nc:]
-        res.append(ca.sqrt(tun.soft_l2) * sl)
-        lin = lin + tun.soft_l1 * ca.sum1(sl)
-        if lay.has_brakes and k > 0:
-            # linear brake cost: makes Tb_cal >= 0 a strongly active bound when braking does
-            # not pay (a purely quadratic cost has a zero multiplier there and the IPM
-            # then parks the torque ~tol above zero instead of at it)
-            lin = lin + w["brake_torque_l1"] * L.TORQUE_SCALE_NM * ca.sum1(X[k][11:15])
-    res += _stage_residuals(lay, X[lay.N], P, lay.N, w, scale=w["terminal_scale"], y_weight=w["terminal_y"])
+            res += stage_residuals(lay, X[k], stage_refs(P, k), w)
+        res += control_residuals(lay, U[k], w, tun)
+        lin = lin + stage_linear_cost(lay, X[k], U[k], w, tun, with_state=k > 0)
+    res += stage_residuals(lay, X[lay.N], stage_refs(P, lay.N), w, scale=w["terminal_scale"], y_weight=w["terminal_y"])
     r = ca.vertcat(*res)
     f = ca.sumsqr(r) + lin
     g = ca.vertcat(*g)
@@ -177,27 +195,12 @@ def rti_functions(name: str, veh: Vehicle | None = None, tun: Tuning | None = No
     (no line search), which tests/ecu/test_rti.py checks; the new multipliers are lam_a and
     lam_x (delta form).
     """
+    from ecu.stagewise import prep_functions  # it builds on this module's stage terms
     tun = tun or load_tuning()
     nlp = build_nlp(name, veh, tun)
     lay = nlp["layout"]
-    W, P = nlp["w"], nlp["p"]
-    jr = ca.jacobian(nlp["residuals"], W)
-    h = 2 * ca.mtimes(jr.T, jr)
-    a = ca.jacobian(nlp["g"], W)
-    lbw, ubw = lay.w_bounds()
-    lbg, ubg = lay.g_bounds()
-    g = nlp["g"]
-    prep = ca.Function("prep", [W, P], [h, ca.gradient(nlp["f"], W), a, lbg - g, ubg - g, lbw - W, ubw - W, nlp["f"]],
-                       ["w", "p"], ["h", "grad", "a", "lba", "uba", "lbx", "ubx", "f"])
-    if tun.solver["expand"]:
-        prep = prep.expand()
-    qp = ca.conic("qp", "hpipm", {"h": h.sparsity(), "a": a.sparsity()}, hpipm_options(lay, tun))
-    # the cost depends on p only through the reference terms, so with a newer snapshot at the tick
-    # the feedback re-evaluates the cost gradient at the prepared point with the tick's p (a few
-    # microseconds) and keeps the prepared linearisation of the dynamics and constraints
-    cost_gradient = ca.Function("cost_gradient", [W, P], [ca.gradient(nlp["f"], W)], ["w", "p"], ["grad"])
-    if tun.solver["expand"]:
-        cost_gradient = cost_gradient.expand()
+    prep, cost_gradient = prep_functions(nlp, tun)
+    qp = ca.conic("qp", "hpipm", {"h": prep.sparsity_out("h"), "a": prep.sparsity_out("a")}, hpipm_options(lay, tun))
     return prep, qp, cost_gradient, nlp
 
 
