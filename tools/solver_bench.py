@@ -66,41 +66,58 @@ def record(controller_name: str, scenario: str = "nominal", controller=None, pro
     return ctrl, steps
 
 
-def replay(ctrl, steps: list[Step], gap_s: float) -> dict:
-    """Solve every recorded step again; per-phase times [ms], QP iterations, solution error."""
+def solve_step(ctrl, i: int, step: Step, gap_s: float) -> tuple[dict, int, float]:
+    """One recorded step again: (phase times [ms], QP iterations, max |dw - recorded|)."""
     c, nx = ctrl._c, ctrl.layout.nx
+    perf = time.perf_counter
+    if gap_s > 0:
+        time.sleep(gap_s)
+    c.meas[:] = step.meas
+    if c.online():                  # the preparation's x_0 and p from the snapshot (not timed:
+        raise RuntimeError(f"step {i}: online() failed")   # the ECU does it before the prep)
+    c.w0[:] = step.w0
+    t0 = perf()
+    rc_prep = c.prep()
+    t1 = perf()
+    rc_online = c.online_tick()
+    np.subtract(c.x0, c.w0[:nx], out=c.dlbx[:nx])
+    c.dubx[:nx] = c.dlbx[:nx]
+    t2 = perf()
+    rc_qp = c.qp()
+    t3 = perf()
+    if rc_prep or rc_online:
+        raise RuntimeError(f"step {i}: prep rc {rc_prep}, online rc {rc_online}")
+    c.lib.hil_qp_stats(c._stats)
+    times = {"prep": (t1 - t0) * 1e3, "qp": (t3 - t2) * 1e3, "feedback": (t3 - t1) * 1e3, "solve": (t3 - t0) * 1e3}
+    diff = float(np.max(np.abs(c.dw - step.dw))) if rc_qp == 0 else float("inf")
+    return times, int(c._stats[1]), diff
+
+
+def replay(ctrl, steps: list[Step], gap_s: float, other=None) -> dict:
+    """Solve every recorded step again; per-phase times [ms], QP iterations, solution error.
+    `other(i, gap_s)`, if given, is another solver's step i, run interleaved with ours (the
+    order alternating step by step), so that both meet the same load."""
     times = {phase: np.empty(len(steps)) for phase in PHASES}
     qp_iterations = np.empty(len(steps), dtype=int)
     max_diff = 0.0
-    perf = time.perf_counter
     for i, step in enumerate(steps):
-        if gap_s > 0:
-            time.sleep(gap_s)
-        c.meas[:] = step.meas
-        if c.online():                  # the preparation's x_0 and p from the snapshot (not timed:
-            raise RuntimeError(f"step {i}: online() failed")   # the ECU does it before the prep)
-        c.w0[:] = step.w0
-        t0 = perf()
-        rc_prep = c.prep()
-        t1 = perf()
-        rc_online = c.online_tick()
-        np.subtract(c.x0, c.w0[:nx], out=c.dlbx[:nx])
-        c.dubx[:nx] = c.dlbx[:nx]
-        t2 = perf()
-        rc_qp = c.qp()
-        t3 = perf()
-        if rc_prep or rc_online:
-            raise RuntimeError(f"step {i}: prep rc {rc_prep}, online rc {rc_online}")
-        c.lib.hil_qp_stats(c._stats)
-        qp_iterations[i] = int(c._stats[1])
-        times["prep"][i], times["qp"][i] = (t1 - t0) * 1e3, (t3 - t2) * 1e3
-        times["feedback"][i] = (t3 - t1) * 1e3
-        times["solve"][i] = (t3 - t0) * 1e3
-        if rc_qp == 0:
-            max_diff = max(max_diff, float(np.max(np.abs(c.dw - step.dw))))
-        else:
-            max_diff = float("inf")
+        if other is not None and i % 2 == 0:
+            other(i, gap_s)
+        t, qp_iterations[i], diff = solve_step(ctrl, i, step, gap_s)
+        if other is not None and i % 2 == 1:
+            other(i, gap_s)
+        for phase in PHASES:
+            times[phase][i] = t[phase]
+        max_diff = max(max_diff, diff)
     return {"times_ms": times, "qp_iterations": qp_iterations, "max_solution_diff": max_diff}
+
+
+def summarise(out: dict, prefix: str, times: dict) -> None:
+    """p50, p99 and max of each phase into out[f'{prefix}{phase}_ms_{stat}']."""
+    for phase in PHASES:
+        t = times[phase]
+        for stat, value in (("p50", np.percentile(t, 50)), ("p99", np.percentile(t, 99)), ("max", t.max())):
+            out[f"{prefix}{phase}_ms_{stat}"] = round(float(value), 4)
 
 
 def save(path, steps: list[Step]) -> None:
@@ -120,9 +137,10 @@ def load(path, ctrl) -> list[Step]:
 
 
 def bench(controller_name: str = "planar", scenario: str = "nominal", controller=None, progress: bool = True,
-          reference=None, save_to=None, max_steps: int | None = None) -> tuple[dict, dict]:
+          reference=None, save_to=None, max_steps: int | None = None, against: str | None = None) -> tuple[dict, dict]:
     """Record once (or load `reference`), replay in both regimes; the figures as a flat dict
-    (see module docstring) and the per-solve times per regime."""
+    (see module docstring) and the per-solve times per regime. against="acados": the same
+    OCP built with acados (tools/acados_bench.py) replayed interleaved, with the ratios."""
     if reference is not None:
         from ecu.controller import Controller
         ctrl = controller or Controller.load(controller_name, build_if_missing=True, progress=progress)
@@ -135,16 +153,23 @@ def bench(controller_name: str = "planar", scenario: str = "nominal", controller
         save(save_to, steps)
     out = {"controller": controller_name, "scenario": scenario, "solves": len(steps)}
     series = {}
-    for regime, gap in REGIMES.items():
-        r = replay(ctrl, steps, gap)
-        series[regime] = r["times_ms"]
-        for phase in PHASES:
-            t = r["times_ms"][phase]
-            for stat, value in (("p50", np.percentile(t, 50)), ("p99", np.percentile(t, 99)), ("max", t.max())):
-                out[f"{regime}_{phase}_ms_{stat}"] = round(float(value), 4)
-        out["qp_iterations_p50"] = float(np.median(r["qp_iterations"]))
-        out["qp_iterations_max"] = int(r["qp_iterations"].max())
-        out["max_solution_diff"] = max(out.get("max_solution_diff", 0.0), r["max_solution_diff"])
+    rival = None
+    if against == "acados":
+        from tools.acados_bench import AcadosRival
+        rival = AcadosRival(ctrl, steps, progress=progress)
+    try:
+        for regime, gap in REGIMES.items():
+            r = replay(ctrl, steps, gap, other=rival.solve if rival else None)
+            series[regime] = r["times_ms"]
+            summarise(out, f"{regime}_", r["times_ms"])
+            out["qp_iterations_p50"] = float(np.median(r["qp_iterations"]))
+            out["qp_iterations_max"] = int(r["qp_iterations"].max())
+            out["max_solution_diff"] = max(out.get("max_solution_diff", 0.0), r["max_solution_diff"])
+            if rival is not None:
+                series[f"acados {regime}"] = rival.take(out, regime)
+    finally:
+        if rival is not None:
+            rival.close()
     return out, series
 
 
@@ -157,21 +182,35 @@ def format_table(r: dict) -> str:
     lines = [f"solver-bench {r['controller']} on {r['scenario']}: {r['solves']} recorded solves, "
              f"QP iterations p50 {r['qp_iterations_p50']:g} max {r['qp_iterations_max']}, "
              f"max |dw - recorded| {r['max_solution_diff']:.2e}",
-             f"{'regime':<8}{'phase':<10}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}"]
-    for regime in REGIMES:
-        for phase in PHASES:
-            lines.append(f"{regime:<8}{phase:<10}" + "".join(f"{r[f'{regime}_{phase}_ms_{s}']:>9.3f}"
-                                                           for s in ("p50", "p99", "max")))
+             f"{'solver':<8}{'regime':<8}{'phase':<10}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}"]
+    for who, prefix in (("project", ""), ("acados", "acados_")):
+        if f"{prefix}warm_solve_ms_p50" not in r:
+            continue
+        for regime in REGIMES:
+            for phase in PHASES:
+                lines.append(f"{who:<8}{regime:<8}{phase:<10}" + "".join(f"{r[f'{prefix}{regime}_{phase}_ms_{s}']:>9.3f}"
+                                                                       for s in ("p50", "p99", "max")))
+    if "ratio_warm_p50" in r:
+        lines.append("project / acados, whole solve: " + ", ".join(
+            f"{regime} p50 {r[f'ratio_{regime}_p50']:.2f} p99 {r[f'ratio_{regime}_p99']:.2f}" for regime in REGIMES))
+        lines.append(f"acados: QP iterations p50 {r['acados_qp_iterations_p50']:g} max {r['acados_qp_iterations_max']}, "
+                     f"max |w - project's| {r['acados_max_solution_diff']:.2e} (steering {r['acados_max_steer_diff_rad']:.1e} rad, "
+                     f"brake {r['acados_max_brake_diff_nm']:.1f} N m)")
     return "\n".join(lines)
 
 
 def main(args) -> int:
     from plant.scenario import ScenarioError
+    from tools.acados_bench import RivalError
     try:
-        r, series = bench(args.controller, args.scenario, reference=args.reference, save_to=args.save)
+        r, series = bench(args.controller, args.scenario, reference=args.reference, save_to=args.save,
+                          against=getattr(args, "against", None))
     except (ScenarioError, ValueError, OSError) as exc:
         print(f"hil solver-bench: {exc}", file=sys.stderr)
         return 2
+    except RivalError as exc:
+        print(f"hil solver-bench --against: {exc}", file=sys.stderr)
+        return 1
     if args.plot:
         r["plot"] = plot(series, args.plot)
     print(json.dumps(r) if args.json else format_table(r) + (f"\nplot: {r['plot']}" if args.plot else ""))

@@ -53,3 +53,24 @@ def test_cli_json_has_every_figure_of_both_regimes(tmp_path, capsys, recorded):
                 assert r[f"{regime}_{phase}_ms_{stat}"] > 0
     assert r["solves"] == 20 and r["max_solution_diff"] < 1e-9 and r["qp_iterations_max"] >= r["qp_iterations_p50"]
     assert (tmp_path / "p.png").stat().st_size > 0
+
+
+def test_a_rival_runs_interleaved_step_by_step_in_alternating_order(recorded):
+    """--against: the other solver's step i runs next to ours, before it on even steps and after
+    it on odd ones, once per step, with the regime's gap."""
+    ctrl, steps = recorded
+    order = []
+    real_solve_step = solver_bench.solve_step
+
+    def ours(ctrl_, i, step, gap_s):
+        order.append(("ours", i))
+        return real_solve_step(ctrl_, i, step, gap_s)
+
+    solver_bench.solve_step, saved = ours, solver_bench.solve_step
+    try:
+        r = solver_bench.replay(ctrl, steps[:4], 0.0, other=lambda i, gap: order.append(("other", i, gap)))
+    finally:
+        solver_bench.solve_step = saved
+    assert order == [("other", 0, 0.0), ("ours", 0), ("ours", 1), ("other", 1, 0.0),
+                     ("other", 2, 0.0), ("ours", 2), ("ours", 3), ("other", 3, 0.0)]
+    assert r["max_solution_diff"] < 1e-9

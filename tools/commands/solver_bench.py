@@ -9,6 +9,9 @@ def add_subparser(sub):
     p.add_argument("--save", default=None, metavar="NPZ", help="keep the recorded sequence (inputs and solutions)")
     p.add_argument("--reference", default=None, metavar="NPZ",
                    help="replay a sequence saved earlier instead of recording one, and check against its solutions")
+    p.add_argument("--against", choices=["acados"], default=None,
+                   help="also the same OCP built with acados (its own environment under the build cache, a "
+                        "subprocess), interleaved, with the ratios")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_run)
 
