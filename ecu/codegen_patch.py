@@ -27,13 +27,21 @@ shipping an unpatched solver (tests/ecu/test_codegen_patch.py checks this).
    reuses HPIPM workspaces the same way). One memory slot per library
    (CASADI_MAX_NUM_THREADS 1; a second controller in one process loads a private copy
    of the .so), so file-scope state is safe. Results are bit-identical.
+6. Gathers instead of sparse projections: casadi_hpipm_solve copies the QP data into
+   HPIPM's blocks with casadi_project (and casadi_hpipm_mproject, the same and a scale),
+   which walks the whole source matrix once per target block (five times the constraint
+   Jacobian), through a dense scatter vector: 9 % of all solver samples in perf. The
+   sparsities are fixed per library, so each call site gets, on its first call, the map
+   from each target nonzero to its source nonzero (found by projecting the source's
+   indices through the same casadi_project), and from then on is one gather, the same
+   copies and the same multiplications: bit-identical.
 """
 
 from __future__ import annotations
 
 import re
 
-PATCH_VERSION = "hil-3"
+PATCH_VERSION = "hil-4"
 
 _MU0 = re.compile(r"^(?P<ind>[ \t]*)p\.hpipm_options\.mu0 = [^;]*;[ \t]*$", re.M)
 _MODE = re.compile(r"^[ \t]*p\.hpipm_options\.mode = (?P<mode>\d+);[ \t]*$", re.M)
@@ -48,6 +56,7 @@ _HPIPM_CREATES = ("d_ocp_qp_dim_create", "d_ocp_qp_dim_set_all", "d_ocp_qp_creat
 _HPIPM_CREATE = re.compile(r"^(?P<ind>[ \t]*)(?P<call>(?P<name>" + "|".join(_HPIPM_CREATES) + r")\([^;]*\);)", re.M)
 _HPIPM_BLOCKS = ("dim_mem", "qp_mem", "qp_sol_mem", "ipm_arg_mem", "ipm_mem")
 _HPIPM_TYPES = ("d_ocp_qp_dim", "d_ocp_qp", "d_ocp_qp_sol", "d_ocp_qp_ipm_arg", "d_ocp_qp_ipm_ws")
+_PROJECT_CALL = re.compile(r"^(?P<ind>[ \t]*)(?P<fn>casadi_project|casadi_hpipm_mproject)\((?P<args>[^;]*)\);[ \t]*$", re.M)
 ARG_DEFAULT_CALL = "d_ocp_qp_ipm_arg_set_default((enum hpipm_mode) {mode}, &p.hpipm_options);"
 
 
@@ -130,5 +139,55 @@ def patch_hpipm_persistent_memory(src: str) -> str:
     return src[:start] + helper + body + src[end:]
 
 
+_GATHER_HELPER = """/* hil: gathers for the QP data conversion (ecu/codegen_patch.py, patch 6) */
+static casadi_int* hil_gather_map[{n}];
+static int hil_gather(int slot, casadi_real factor, int scale, const casadi_real* x, const casadi_int* sp_x,
+                      casadi_real* y, const casadi_int* sp_y, casadi_real* w) {{
+  casadi_int i, n = sp_y[2 + sp_y[1]];
+  casadi_int* m = hil_gather_map[slot];
+  if (!m) {{
+    casadi_int nx = sp_x[2 + sp_x[1]];
+    casadi_real* ix = (casadi_real*) malloc((nx ? nx : 1) * sizeof(casadi_real));
+    casadi_real* iy = (casadi_real*) malloc((n ? n : 1) * sizeof(casadi_real));
+    m = (casadi_int*) malloc((n ? n : 1) * sizeof(casadi_int));
+    if (!ix || !iy || !m) {{ free(ix); free(iy); free(m); return 1; }}
+    for (i = 0; i < nx; ++i) ix[i] = (casadi_real) (i + 1);
+    casadi_project(ix, sp_x, iy, sp_y, w);   /* the source index of each target nonzero, 0: none */
+    for (i = 0; i < n; ++i) m[i] = (casadi_int) iy[i] - 1;
+    free(ix);
+    free(iy);
+    hil_gather_map[slot] = m;
+  }}
+  for (i = 0; i < n; ++i) y[i] = m[i] >= 0 ? x[m[i]] : 0;
+  if (scale) for (i = 0; i < n; ++i) y[i] *= factor;
+  return 0;
+}}
+"""
+
+
+def patch_gathers(src: str) -> str:
+    """casadi_hpipm_solve: each casadi_project / casadi_hpipm_mproject call a gather (patch 6)."""
+    start = _one(_HPIPM_FN, src, "QP gathers")
+    end = src.find("\n}\n", start)
+    body = src[start:end]
+    calls = list(_PROJECT_CALL.finditer(body))
+    if not calls:
+        raise PatchError("QP gathers: no casadi_project / casadi_hpipm_mproject call in casadi_hpipm_solve")
+    out, last = [], 0
+    for slot, m in enumerate(calls):
+        args = [a.strip() for a in m.group("args").split(",")]
+        if m.group("fn") == "casadi_project" and len(args) == 5:
+            factor, scale, rest = "1.0", 0, args
+        elif m.group("fn") == "casadi_hpipm_mproject" and len(args) == 6:
+            factor, scale, rest = args[0], 1, args[1:]
+        else:
+            raise PatchError(f"QP gathers: unexpected call {m.group(0).strip()!r}")
+        out.append(body[last:m.start()])
+        out.append(f"{m.group('ind')}if (hil_gather({slot}, {factor}, {scale}, {', '.join(rest)})) return 1;")
+        last = m.end()
+    body = "".join(out) + body[last:]
+    return src[:start] + _GATHER_HELPER.format(n=len(calls)) + body + src[end:]
+
+
 def apply_all(src: str) -> str:
-    return patch_qp_stats(patch_hpipm_persistent_memory(patch_hpipm_arg_defaults(src)))
+    return patch_qp_stats(patch_gathers(patch_hpipm_persistent_memory(patch_hpipm_arg_defaults(src))))

@@ -89,7 +89,7 @@ def _jacobian(lay: L.Layout, block_sp, block_nz: list):
     nonzeros are the block's, in the block's order: the nonzeros of dg/dw are those of the
     blocks one after the other (x_0 without the gap_{-1} and path_0 rows, x_N only the
     identity), and the matrix is a plain concatenation, no sparse transposes."""
-    nx, npath = lay.nx, lay.npath
+    nx = lay.nx
     brow, bcol = block_sp.get_triplet()
     rows, cols, nz = [], [], []
     for k in range(lay.N):

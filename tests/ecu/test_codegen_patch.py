@@ -75,3 +75,22 @@ def test_hpipm_memory_patch_refuses_unknown_shape():
         patch_hpipm_persistent_memory(four)
     with pytest.raises(PatchError, match="HPIPM memory"):
         patch_hpipm_persistent_memory("int main(void) {\n  return 0;\n}\n")
+
+
+def test_qp_data_conversion_is_gathers_in_freshly_generated_c(tmp_path):
+    """Patch 6: no sparse projection is left in casadi_hpipm_solve, each call site is a gather."""
+    pytest.importorskip("casadi")
+    src = codegen.generate_c("lin-bicycle", tmp_path).read_text()
+    start = src.index("int casadi_hpipm_solve(struct casadi_hpipm_data* d")
+    body = src[start:src.index("\n}\n", start)]
+    assert "casadi_project(" not in body and "casadi_hpipm_mproject(" not in body
+    assert body.count("if (hil_gather(") >= 10
+    assert "static int hil_gather(int slot" in src
+
+
+def test_gather_patch_refuses_an_unknown_call():
+    from ecu.codegen_patch import _HPIPM_FN, patch_gathers
+    with pytest.raises(PatchError, match="unexpected call"):
+        patch_gathers(_HPIPM_FN + "  casadi_project(a, b, c);\n}\n")
+    with pytest.raises(PatchError, match="no casadi_project"):
+        patch_gathers(_HPIPM_FN + "  x = 1;\n}\n")
