@@ -44,9 +44,12 @@ from ecu.scheduler import CycleClock, sleep_until
 from ecu.worker import Injection, SolverWorker
 
 SEND_DEADLINE_S = 0.010          # a new solution must be ready 10 ms after the tick, else fallback
-SEND_SLOT_S = 0.0022             # commands ready earlier leave at tick + 2.2 ms (a fixed output instant); timing-bench,
-                                 # 5 interleaved runs each, slot 1.8 / 2.2 / 2.5 ms: latency p99 median 2.11 / 2.47-2.52 / 2.68 ms,
-                                 # period p99 dev median 0.50 / 0.25-0.38 / 0.26 ms (worst 0.93 / 0.88 / 0.35): 2.2 leaves room in both
+SEND_SLOT_S = 0.00215            # commands ready earlier leave at tick + 2.15 ms (a fixed output instant). It has to cover a
+                                 # speculation miss, the feedback at the tick: the 2.2 ms of the timing-bench runs (slot 1.8 /
+                                 # 2.2 / 2.5 ms: latency p99 median 2.11 / 2.47-2.52 / 2.68 ms, period p99 dev median 0.50 /
+                                 # 0.25-0.38 / 0.26 ms) less what the stage-wise cost gradient and the QP gathers took off it
+                                 # (hil solver-bench replay, min of 5 per step: 0.463 -> 0.411 ms median, 0.561 -> 0.519 p90,
+                                 # cost gradient 0.019 -> 0.005 ms, together ~0.06 ms at p50 and p90): the margin kept, 0.05 ms earlier
 PREFETCH_LEAD_S = 0.0045         # the RTI preparation phase this long before the tick (0: off, both phases after it)
 SPECULATE_LEAD_S = 0.002         # the feedback phase ahead on the latest snapshot, kept if still the latest at the tick (0: off)
 RESPECULATE_STOP_S = 0.001       # ... and again on each newer snapshot until this long before the tick (then wait_next's spin)
