@@ -24,6 +24,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import shutil
 import subprocess
 import sys
 import venv
@@ -69,6 +70,14 @@ def _library_dir(python: Path) -> Path:
     return Path(r.stdout.strip()) / "install" / "lib"
 
 
+def _prune(root: Path, controller: str, keep: Path) -> None:
+    """Keep the newest codegen.KEEP_BUILDS acados builds of a controller (one per solver cache key)."""
+    builds = sorted((d for d in root.glob(f"acados-{controller}-*") if d.is_dir() and d != keep),
+                    key=lambda d: d.stat().st_mtime, reverse=True)
+    for d in builds[codegen.KEEP_BUILDS - 1:]:
+        shutil.rmtree(d, ignore_errors=True)
+
+
 class AcadosRival:
     """The acados solver of `ctrl`'s problem in its subprocess, fed the recorded steps."""
 
@@ -93,9 +102,11 @@ class AcadosRival:
         env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]), OPENBLAS_NUM_THREADS="1",
                    LD_LIBRARY_PATH=str(_library_dir(python)))
         self._log = build_dir / "worker.log"
+        _prune(root, ctrl.name, keep=build_dir)
         say(f"building the {ctrl.name} OCP with acados in {build_dir} (cached) ...")
+        self._log_file = open(self._log, "w")
         self._proc = subprocess.Popen([str(python), "-m", "tools.acados_ocp", str(build_dir), str(inputs), ctrl.name],
-                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=open(self._log, "w"),
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._log_file,
                                       text=True, env=env)
         self._inputs = inputs
         hello = self._read()
@@ -143,4 +154,5 @@ class AcadosRival:
                 self._proc.wait(10)
         except (OSError, subprocess.TimeoutExpired):
             self._proc.kill()
+        self._log_file.close()
         self._inputs.unlink(missing_ok=True)

@@ -93,14 +93,15 @@ def solve_step(ctrl, i: int, step: Step, gap_s: float) -> tuple[dict, int, float
     return times, int(c._stats[1]), diff
 
 
-def replay(ctrl, steps: list[Step], gap_s: float, other=None) -> dict:
+def replay(ctrl, steps: list[Step], gap_s: float, other=None, progress: bool = False, desc: str = "replay") -> dict:
     """Solve every recorded step again; per-phase times [ms], QP iterations, solution error.
     `other(i, gap_s)`, if given, is another solver's step i, run interleaved with ours (the
     order alternating step by step), so that both meet the same load."""
     times = {phase: np.empty(len(steps)) for phase in PHASES}
     qp_iterations = np.empty(len(steps), dtype=int)
     max_diff = 0.0
-    for i, step in enumerate(steps):
+    from tqdm import tqdm
+    for i, step in enumerate(tqdm(steps, desc=desc, unit="solve", file=sys.stderr, disable=not progress, leave=False)):
         if other is not None and i % 2 == 0:
             other(i, gap_s)
         t, qp_iterations[i], diff = solve_step(ctrl, i, step, gap_s)
@@ -159,7 +160,8 @@ def bench(controller_name: str = "planar", scenario: str = "nominal", controller
         rival = AcadosRival(ctrl, steps, progress=progress)
     try:
         for regime, gap in REGIMES.items():
-            r = replay(ctrl, steps, gap, other=rival.solve if rival else None)
+            r = replay(ctrl, steps, gap, other=rival.solve if rival else None, progress=progress,
+                       desc=f"{regime} ({'35 ms apart' if gap else 'back to back'})")
             series[regime] = r["times_ms"]
             summarise(out, f"{regime}_", r["times_ms"])
             out["qp_iterations_p50"] = float(np.median(r["qp_iterations"]))
