@@ -12,7 +12,7 @@ One cycle k in real time (RealTimeRunner.cycle), tick_k = t0 + k * 35 ms on CLOC
                            command), none seen yet -> INIT
                  solve     open the output slot, post the feedback to the  RealTimeRunner.solve, ecu/worker.py,
                            solver thread, wait for it until the deadline   ecu/controller.py (solve_c, finish)
-  tick + 2.2 ms  command   the solver thread sends a feasible command at   ecu/output.py (OutputSlot.deliver)
+  tick + 2.15 ms command   the solver thread sends a feasible command at   ecu/output.py (OutputSlot.deliver)
                            the send slot, or at once when later (ACTIVE)
   tick + 10 ms   deadline  close the slot; late -> deadline miss, refused  EcuRuntime._judge, EcuRuntime._command
                            -> solver failure: the next step of the last
