@@ -102,7 +102,7 @@ def parse(spec: str) -> dict:
             raise BusSpecError(f"bad loopback port {arg!r} in bus spec {spec!r}; use loopback or loopback:54701") from None
         if not 1 <= port <= 65535:
             raise BusSpecError(f"loopback port {port} in bus spec {spec!r} is outside 1-65535; use e.g. loopback:54701")
-        return {"interface": "remote", "channel": f"ws://{loopback.HOST}:{port}/", "_port": port}
+        return {"interface": "remote", "channel": loopback.client_url(port), "_port": port}   # the per-run token in the URL
     if kind == "virtual":
         return {"interface": "virtual", "channel": arg or "hil", "receive_own_messages": False}
     if "=" in spec:
@@ -129,6 +129,7 @@ def open_bus(spec: str = "auto") -> can.BusABC:
             raise BusSpecError(reason)
     if port is not None:
         ensure_loopback_server(port)
+        config["channel"] = loopback.client_url(port)    # the token of a server started just now
     return _connect(spec, config)
 
 
@@ -144,7 +145,12 @@ def _connect(spec: str, config: dict) -> can.BusABC:
     except Exception as exc:  # python-can backends raise assorted errors
         text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         if remote:
-            raise BusSpecError(f"cannot open bus {spec!r}: 127.0.0.1 port {config['channel'].rsplit(':', 1)[1].rstrip('/')} "
+            port = spec.partition(":")[2] or loopback.DEFAULT_PORT
+            if "response status" in text:     # a loopback server that said no: 403 for a wrong or missing token
+                raise BusSpecError(f"cannot open bus {spec!r}: the loopback bus server on 127.0.0.1:{port} refused this client "
+                                   f"(wrong or missing token); run it from the process that started the bus, which sets "
+                                   f"{loopback.TOKEN_ENV}") from None
+            raise BusSpecError(f"cannot open bus {spec!r}: 127.0.0.1 port {port} "
                                f"does not answer as a loopback bus server ({text}); something else holds it? "
                                f"use --bus loopback:<other port>") from None
         raise BusSpecError(f"cannot open bus {spec!r}: {text}") from None
@@ -153,6 +159,8 @@ def _connect(spec: str, config: dict) -> can.BusABC:
             socket.setdefaulttimeout(previous)
     if remote:
         bus.socket.settimeout(None)
+        bus.channel_info = loopback.redact(str(bus.channel_info))    # the token stays out of every log
+        bus.channel = loopback.redact(str(bus.channel))
     return bus
 
 
@@ -221,8 +229,11 @@ class ResilientBus(can.BusABC):
             return
         self._tries += 1
         self._next_try = now + RECONNECT_BACKOFF_S[min(self._tries, len(RECONNECT_BACKOFF_S) - 1)]
+        config = dict(self._config)
+        if self._port is not None:
+            config["channel"] = loopback.client_url(self._port)
         try:
-            inner = _connect(self.spec, dict(self._config))
+            inner = _connect(self.spec, config)
         except BusSpecError:
             return
         with self._lock:

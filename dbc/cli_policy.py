@@ -19,6 +19,20 @@ def add_bus_argument(parser, default: str = "auto", help_extra: str = "") -> Non
     parser.add_argument("--bus", default=default, help=BUS_HELP + (f"; {help_extra}" if help_extra else ""))
 
 
+def add_key_argument(parser) -> None:
+    """--key-file: the SecOC profile's key (dbc/secoc.py); without it HIL_SECOC_KEY_FILE, else the profile is off."""
+    parser.add_argument("--key-file", default=None, metavar="FILE",
+                        help="SecOC-style authentication with this key (`hil keygen FILE`); default: $HIL_SECOC_KEY_FILE, else off")
+
+
+def configure_security(args) -> str:
+    """Turn this process's SecOC profile on or off from --key-file / HIL_SECOC_KEY_FILE; says which (never the key)."""
+    from dbc import secoc
+    key = secoc.key_from(getattr(args, "key_file", None))
+    secoc.configure(key)
+    return "SecOC profile on" if key is not None else "SecOC profile off"
+
+
 def add_debug_argument(parser) -> None:
     parser.add_argument("--debug", action="store_true", help="show the traceback of an error, not only its line")
 

@@ -95,9 +95,13 @@ def load_contract(path: str | None = None) -> Contract:
 class Packer:
     """Builds protected frames by message name; one alive counter per message."""
 
-    def __init__(self, contract: Contract | None = None):
+    def __init__(self, contract: Contract | None = None, signer=None):
         self.contract = contract or load_contract()
         self._counters = {}
+        if signer is None:           # the process's SecOC profile, when it is on (dbc.secoc.configure)
+            from dbc import secoc
+            signer = secoc.process_signer()
+        self.signer = signer         # dbc.secoc.Signer: the group frames of dbc.messages get their authenticator
 
     def pack(self, name: str, values: dict, counter: int | None = None, saturate: bool = False) -> can.Message:
         """Frame for `name`. `counter` forces the alive counter (messages of one sample share it);

@@ -25,10 +25,25 @@ SOLVER_STATUS = ("OK", "MAX_ITER", "QP_FAIL", "NON_FINITE", "INFEASIBLE", "NOT_R
 PLANT_STATUS_MESSAGE = "PLANT_STATUS"
 PLANT_STATES = ("WAITING", "RUNNING", "ENDED")      # PLANT_STATUS.plant_state
 PLANT_END_REPEATS = 3                                 # ENDED goes out this many times, 10 ms apart (one may be lost)
+# SecOC-style authenticators (dbc/secoc.py), sent after their sample only with the profile on
+COMMAND_AUTH, STATE_AUTH, SCENARIO_AUTH, PLANT_STATUS_AUTH = "ECU_CMD_AUTH", "VEH_AUTH", "SCN_AUTH", "PLANT_STATUS_AUTH"
+AUTH_MESSAGES = (COMMAND_AUTH, STATE_AUTH, SCENARIO_AUTH, PLANT_STATUS_AUTH)
+
+
+def _signed(packer: Packer, auth: str, frames: list, freshness: int | None) -> list:
+    """The frames of one sample, followed by its authenticator when the packer signs."""
+    if packer.signer is None:
+        return frames
+    return packer.signer.sign(auth, frames, freshness)
 
 
 def plant_status_frame(packer: Packer, state: str):
     return packer.pack(PLANT_STATUS_MESSAGE, {"plant_state": PLANT_STATES.index(state)})
+
+
+def plant_status_frames(packer: Packer, state: str) -> list:
+    """PLANT_STATUS, and its authenticator with the profile on."""
+    return _signed(packer, PLANT_STATUS_AUTH, [plant_status_frame(packer, state)], None)
 
 _SCENARIO_SIGNALS = {   # ScenarioInfo field -> (message, signal)
     "scenario_id": ("SCN_INFO", "scenario_id"), "set_id": ("SCN_INFO", "set_id"),
@@ -54,8 +69,9 @@ class Command:
     brake_torque_cmd_nm: tuple
 
 
-def state_frames(packer: Packer, state: VehicleState, plant_dt_s: float, counter: int):
-    """The six frames of one plant sample (values saturate at the signal ranges, like a sensor)."""
+def state_frames(packer: Packer, state: VehicleState, plant_dt_s: float, counter: int, freshness: int | None = None):
+    """The six frames of one plant sample (values saturate at the signal ranges, like a sensor);
+    `freshness`: the plant's full sample count (counter is its low 4 bits), for the authenticator."""
     tb, ws = state.brake_torque_nm, state.wheel_speed_radps
     groups = (
         ("VEH_TIME", {"plant_step": state.plant_step % 2 ** 32, "plant_dt": plant_dt_s}),
@@ -66,7 +82,8 @@ def state_frames(packer: Packer, state: VehicleState, plant_dt_s: float, counter
         ("VEH_BRAKE", {f"brake_torque_{w}": tb[i] for i, w in enumerate(WHEELS)}),
         ("VEH_WHEEL", {f"wheel_speed_{w}": ws[i] for i, w in enumerate(WHEELS)}),
     )
-    return [packer.pack(name, values, counter=counter, saturate=True) for name, values in groups]
+    frames = [packer.pack(name, values, counter=counter, saturate=True) for name, values in groups]
+    return _signed(packer, STATE_AUTH, frames, counter if freshness is None else freshness)
 
 
 def vehicle_state(values: dict) -> VehicleState:
@@ -82,11 +99,12 @@ def vehicle_state(values: dict) -> VehicleState:
     )
 
 
-def scenario_frames(packer: Packer, info: ScenarioInfo, counter: int):
+def scenario_frames(packer: Packer, info: ScenarioInfo, counter: int, freshness: int | None = None):
     per_message = {name: {} for name in SCENARIO_MESSAGES}
     for field_name, (message, signal) in _SCENARIO_SIGNALS.items():
         per_message[message][signal] = getattr(info, field_name)
-    return [packer.pack(name, per_message[name], counter=counter) for name in SCENARIO_MESSAGES]
+    frames = [packer.pack(name, per_message[name], counter=counter) for name in SCENARIO_MESSAGES]
+    return _signed(packer, SCENARIO_AUTH, frames, counter if freshness is None else freshness)
 
 
 def scenario_info(values: dict) -> ScenarioInfo:
@@ -102,7 +120,8 @@ def command_frames(packer: Packer, command: Command):
     counter = command.ecu_cycle % 16
     brake = {f"brake_torque_cmd_{w}": command.brake_torque_cmd_nm[i] for i, w in enumerate(WHEELS)}
     steer = {"road_wheel_angle_cmd": command.road_wheel_angle_cmd_rad, "ecu_cycle": command.ecu_cycle % 65536}
-    return [packer.pack("ECU_BRAKE_CMD", brake, counter=counter), packer.pack("ECU_STEER_CMD", steer, counter=counter)]
+    frames = [packer.pack("ECU_BRAKE_CMD", brake, counter=counter), packer.pack("ECU_STEER_CMD", steer, counter=counter)]
+    return _signed(packer, COMMAND_AUTH, frames, command.ecu_cycle)   # freshness: the full ECU cycle k
 
 
 def command(values: dict) -> Command:

@@ -4,7 +4,7 @@ import argparse
 import sys
 
 from dbc.bus import BUS_GIVE_UP_S
-from dbc.cli_policy import add_bus_argument, add_debug_argument, run
+from dbc.cli_policy import add_bus_argument, add_debug_argument, add_key_argument, run
 from dbc.process import RT_PRIORITY_ECU
 from ecu.layout import CONTROLLERS
 from ecu.runtime import PREFETCH_LEAD_S, SEND_DEADLINE_S, SEND_SLOT_S, SPECULATE_LEAD_S
@@ -32,6 +32,7 @@ def build_parser():
                    help="planar: the integrated NMPC; nl-bicycle, lin-bicycle: the paper's baselines")
     p.add_argument("--lockstep", action="store_true", help="cycle on the plant's samples instead of the wall clock")
     p.add_argument("--summary", default=None, metavar="FILE", help="also write the stop summary JSON here")
+    add_key_argument(p)
     p.add_argument("--bus-give-up-s", type=float, default=BUS_GIVE_UP_S, metavar="S",
                    help="a failed bus is reopened with backoff for S seconds, then the ECU stops (summary, rc 1)")
     p.add_argument("--cycles", type=int, default=None,
@@ -67,7 +68,11 @@ def build_parser():
 
 
 def _run(args) -> int:
+    import sys
+
+    from dbc.cli_policy import configure_security
     from ecu import runtime
+    print(f"ecu: {configure_security(args)}", file=sys.stderr, flush=True)
     return runtime.main(args)
 
 
@@ -100,9 +105,10 @@ def main(argv=None) -> int:
         parser.print_help()
         return 2
     from dbc.bus import BusSpecError
+    from dbc.secoc import KeyFileError
     from ecu.calibration import CalibrationError
     args.func = _checked(args.func)
-    return run(f"ecu {args.command}", args, (BusSpecError, CalibrationError, OSError))
+    return run(f"ecu {args.command}", args, (BusSpecError, CalibrationError, KeyFileError, OSError))
 
 
 if __name__ == "__main__":

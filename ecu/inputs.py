@@ -9,8 +9,10 @@ import sys
 import threading
 import time
 
-from dbc import messages
+from dbc import messages, secoc
 from dbc.codec import Receiver, load_contract
+
+SNAPSHOT_LOG = 4096          # snapshots kept in the log of the stop summary (40 s of 10 ms samples)
 
 
 class InputMonitor:
@@ -18,7 +20,12 @@ class InputMonitor:
         self.bus = bus
         self.clock = clock
         self.receiver = Receiver(accept=messages.STATE_MESSAGES + messages.SCENARIO_MESSAGES
-                                 + (messages.PLANT_STATUS_MESSAGE,), clock=clock)
+                                 + (messages.PLANT_STATUS_MESSAGE, messages.STATE_AUTH, messages.SCENARIO_AUTH,
+                                    messages.PLANT_STATUS_AUTH), clock=clock)
+        # SecOC profile on: only frames of verified samples reach the receiver (and so the NMPC);
+        # an unauthenticated or stale sample is a missing one (fallback / FAULT as for a lost sample)
+        self.secure = secoc.process_input((messages.STATE_AUTH, messages.SCENARIO_AUTH, messages.PLANT_STATUS_AUTH))
+        self.snapshot_log = []       # [monotonic rx time, plant_step, x, y] of the snapshots taken (hil attack), bounded
         period_s = load_contract().spec("VEH_TIME").cycle_time_s
         self._states = messages.tolerant_state_assembler(period_s)
         self._scenarios = messages.scenario_assembler()
@@ -51,32 +58,38 @@ class InputMonitor:
             self._new_state.notify_all()
 
     def _receive(self):
-        recv, feed = self.bus.recv, self.receiver.feed
+        recv, secure = self.bus.recv, self.secure
         while not self._stop:
             frame = recv(0.1)
             if frame is None:
                 continue
             now = self.clock()
-            accepted = feed(frame, now=now)
-            if accepted is None:
-                continue
-            name, values, counter = accepted
-            if name == messages.PLANT_STATUS_MESSAGE:
-                with self._new_state:
-                    self.plant_state = messages.PLANT_STATES[min(int(values["plant_state"]), len(messages.PLANT_STATES) - 1)]
-                    self._new_state.notify_all()     # a lockstep ECU waiting for a sample learns of the end at once
-                continue
-            state = self._states.feed(name, values, counter, now)
-            if state is not None:
-                with self._new_state:
-                    self.state, self.state_rx_s = state, now
-                    self.snapshots += 1
-                    self._new_state.notify_all()
-                continue
-            scenario = self._scenarios.feed(name, values, counter)
-            if scenario is not None:
-                with self._lock:
-                    self.scenario = scenario
+            for passed in (secure.feed(frame) if secure is not None else (frame,)):
+                self._receive_frame(passed, now)
+
+    def _receive_frame(self, frame, now):
+        accepted = self.receiver.feed(frame, now=now)
+        if accepted is None:
+            return
+        name, values, counter = accepted
+        if name == messages.PLANT_STATUS_MESSAGE:
+            with self._new_state:
+                self.plant_state = messages.PLANT_STATES[min(int(values["plant_state"]), len(messages.PLANT_STATES) - 1)]
+                self._new_state.notify_all()     # a lockstep ECU waiting for a sample learns of the end at once
+            return
+        state = self._states.feed(name, values, counter, now)
+        if state is not None:
+            with self._new_state:
+                self.state, self.state_rx_s = state, now
+                self.snapshots += 1
+                self._new_state.notify_all()
+            if len(self.snapshot_log) < SNAPSHOT_LOG:
+                self.snapshot_log.append([round(now, 6), state.plant_step, state.x_m, state.y_m])
+            return
+        scenario = self._scenarios.feed(name, values, counter)
+        if scenario is not None:
+            with self._lock:
+                self.scenario = scenario
 
     def latest(self):
         """(state, state_rx_s, scenario) as one consistent read."""
@@ -96,7 +109,9 @@ class InputMonitor:
             return self.state, self.snapshots, self.scenario
 
     def assembly_stats(self) -> dict:
-        return self._states.stats()
+        """The sample assembler's counts; with the SecOC profile its verification counts; the snapshot log."""
+        return {**self._states.stats(), "secoc": self.secure.stats() if self.secure is not None else None,
+                "snapshot_log": self.snapshot_log}
 
     @property
     def rejected_frames(self) -> int:

@@ -5,7 +5,7 @@ import json
 import sys
 
 from dbc.bus import BUS_GIVE_UP_S
-from dbc.cli_policy import add_bus_argument, add_debug_argument, run
+from dbc.cli_policy import add_bus_argument, add_debug_argument, add_key_argument, run
 
 DESCRIPTION = """Vehicle plant simulator (double-track, Magic Formula tyres, hydraulic brakes).
 
@@ -28,6 +28,7 @@ def build_parser():
     mode.add_argument("--lockstep", action="store_true", help="advance one ECU cycle per valid command")
     p.add_argument("--truth", default=None, metavar="FILE", help="write ground truth at full rate to this CSV")
     p.add_argument("--summary", default=None, metavar="FILE", help="also write the stop summary JSON here")
+    add_key_argument(p)
     p.add_argument("--bus-give-up-s", type=float, default=BUS_GIVE_UP_S, metavar="S",
                    help="a failed bus is reopened with backoff for S seconds, then the plant stops (summary, rc 1)")
     p.add_argument("--params", default=None, metavar="FILE", help="vehicle parameter file (default: plant/params/sedan.toml)")
@@ -50,7 +51,11 @@ def build_parser():
 
 
 def _run(args) -> int:
+    import sys
+
+    from dbc.cli_policy import configure_security
     from plant import process
+    print(f"plant: {configure_security(args)}", file=sys.stderr, flush=True)
     return process.main(args)
 
 
@@ -78,9 +83,10 @@ def main(argv=None) -> int:
         parser.print_help()
         return 2
     from dbc.bus import BusSpecError
+    from dbc.secoc import KeyFileError
     from plant.params import ParamsError
     from plant.scenario import ScenarioError
-    return run(f"plant {args.command}", args, (BusSpecError, ScenarioError, ParamsError, OSError))
+    return run(f"plant {args.command}", args, (BusSpecError, ScenarioError, ParamsError, KeyFileError, OSError))
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ import threading
 import time
 from collections import deque
 
-from dbc import messages
+from dbc import messages, secoc
 from dbc.codec import Packer, Receiver
 from dbc.limits import ECU_CYCLE_S
 from dbc.process import RT_PRIORITY_PLANT, drop_realtime, emit_summary, set_fifo, stop_on_signals
@@ -46,7 +46,9 @@ class PlantProcess:
         self.time_dilation = time_dilation   # wall seconds per simulated second (emulated guests: > 1)
         self.silence = (silence_at_s, silence_at_s + silence_for_s) if silence_at_s is not None else None
         self.packer = Packer()
-        self.receiver = Receiver(accept=messages.COMMAND_MESSAGES + messages.ECU_TELEMETRY_MESSAGES)
+        self.receiver = Receiver(accept=messages.COMMAND_MESSAGES + messages.ECU_TELEMETRY_MESSAGES + (messages.COMMAND_AUTH,))
+        # SecOC profile on: commands reach the assembler (and the gate) only from verified samples
+        self.secure = secoc.process_input((messages.COMMAND_AUTH,))
         self.commands = messages.tolerant_command_assembler(ECU_CYCLE_S)
         self.gate = SafetyGate()
         self.truth = None
@@ -67,6 +69,7 @@ class PlantProcess:
         self.sched = "SCHED_OTHER (lockstep: not real time)"
         self.ecu_mode = None          # latest ecu_mode from ECU_STATUS
         self.accept_log = []          # [monotonic reception time, ecu_cycle, ecu_mode of that cycle] of accepted commands
+        self.applied_log = []         # [monotonic reception time, ecu_cycle, angle, 4 torques] of accepted commands (hil attack)
         self.t0_monotonic = None      # monotonic time of model time 0 (real time)
         self._modes = {}              # ecu_cycle -> ecu_mode of the latest status frames
         self._last_truth_flush = time.monotonic()
@@ -87,25 +90,29 @@ class PlantProcess:
             if frame is None:
                 continue
             now = time.monotonic()
-            accepted = self.receiver.feed(frame, now=now)
-            if accepted is None:
-                continue
-            name, values, counter = accepted
-            if name == "ECU_STATUS":
-                self._ecu_seen.set()
-                self.ecu_mode = int(values["ecu_mode"])
-                cycle = int(values["ecu_cycle"])
-                self._modes[cycle] = self.ecu_mode
-                if len(self._modes) > 16:
-                    self._modes.pop(next(iter(self._modes)))
-                log = self.accept_log
-                if log and log[-1][1] == cycle and log[-1][2] is None:
-                    log[-1][2] = self.ecu_mode          # the status frame follows its cycle's command
-            command = self.commands.feed(name, values, counter, now)
-            if command is not None:
-                with self._inbox_ready:
-                    self._inbox.append((command, now))
-                    self._inbox_ready.notify()
+            for passed in (self.secure.feed(frame) if self.secure is not None else (frame,)):
+                self._receive_frame(passed, now)
+
+    def _receive_frame(self, frame, now):
+        accepted = self.receiver.feed(frame, now=now)
+        if accepted is None:
+            return
+        name, values, counter = accepted
+        if name == "ECU_STATUS":
+            self._ecu_seen.set()
+            self.ecu_mode = int(values["ecu_mode"])
+            cycle = int(values["ecu_cycle"])
+            self._modes[cycle] = self.ecu_mode
+            if len(self._modes) > 16:
+                self._modes.pop(next(iter(self._modes)))
+            log = self.accept_log
+            if log and log[-1][1] == cycle and log[-1][2] is None:
+                log[-1][2] = self.ecu_mode          # the status frame follows its cycle's command
+        command = self.commands.feed(name, values, counter, now)
+        if command is not None:
+            with self._inbox_ready:
+                self._inbox.append((command, now))
+                self._inbox_ready.notify()
 
     def _send(self, frames):
         for frame in frames:
@@ -123,28 +130,28 @@ class PlantProcess:
             return
         state = self.sim.measurement(self.sim.step_count)
         self.gate.note_applied(state.brake_torque_nm)
-        self._send(messages.state_frames(self.packer, state, self.sim.dt_s, self.samples % 16))
+        self._send(messages.state_frames(self.packer, state, self.sim.dt_s, self.samples % 16, freshness=self.samples))
         self.samples += 1
 
     def publish_scenario(self):
         if self._silent():
             return
-        self._send(messages.scenario_frames(self.packer, self.info, self.announcements % 16))
-        self._send([messages.plant_status_frame(self.packer, self.plant_state)])
+        self._send(messages.scenario_frames(self.packer, self.info, self.announcements % 16, freshness=self.announcements))
+        self._send(messages.plant_status_frames(self.packer, self.plant_state))
         self.announcements += 1
 
     def _set_plant_state(self, state: str):
         if state != self.plant_state:
             self.plant_state = state
             if not self._silent():
-                self._send([messages.plant_status_frame(self.packer, state)])    # a change goes out at once
+                self._send(messages.plant_status_frames(self.packer, state))    # a change goes out at once
 
     def announce_end(self):
         """The scenario reached its duration: ENDED on the bus, a few times (one may be lost), so the
         ECU stops cleanly instead of cycling in FAULT until it is killed."""
         self.plant_state = "ENDED"
         for _ in range(messages.PLANT_END_REPEATS):
-            self._send([messages.plant_status_frame(self.packer, "ENDED")])
+            self._send(messages.plant_status_frames(self.packer, "ENDED"))
             time.sleep(STATE_PERIOD_S * self.time_dilation)
 
     # --- simulation side ------------------------------------------------------------------------
@@ -152,6 +159,7 @@ class PlantProcess:
         if self.gate.offer(command, now_s, received_at_s) and len(self.accept_log) < ACCEPT_LOG:
             cycle = command.ecu_cycle % 65536
             self.accept_log.append([round(received_monotonic, 6), cycle, self._modes.get(cycle)])
+            self.applied_log.append([round(received_monotonic, 6), cycle, command.road_wheel_angle_cmd_rad, *command.brake_torque_cmd_nm])
 
     def _bus_failed(self, now_s: float) -> bool:
         """The bus is down or the receive thread died: safe state now; True once the run must end."""
@@ -297,7 +305,8 @@ class PlantProcess:
                 "samples_published": self.samples, "frames_sent": self.frames_sent, "plant_state": self.plant_state, "send_errors": self.send_errors,
                 "gate": self.gate.stats(), "rx": self.receiver.stats(), "commands": self.commands.stats(),
                 "sched": self.sched, "error": self.error, "t0_monotonic": self.t0_monotonic,
-                "gate_accepts": self.accept_log, "truth_rows": self.truth.rows_written if self.truth else None,
+                "gate_accepts": self.accept_log, "gate_applied": self.applied_log,
+                "secoc": self.secure.stats() if self.secure is not None else None, "truth_rows": self.truth.rows_written if self.truth else None,
                 "bus": self.bus.status() if hasattr(self.bus, "status") else None}
 
 

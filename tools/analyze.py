@@ -58,7 +58,7 @@ def _clean(v):
     return v
 
 
-def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s: float = WARMUP_S_DEFAULT) -> dict:
+def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s: float = WARMUP_S_DEFAULT, key_file=None) -> dict:
     """Analyse one trace. Returns a JSON-ready dict (see DEFINITIONS for every KPI).
     Raises AnalyzeError for a missing or unreadable trace / truth file, ContractError for the DBC."""
     contract = load_contract(str(dbc_path) if dbc_path else None)
@@ -85,6 +85,7 @@ def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s
 
     result = {
         "trace": str(trace_path), "dbc": str(contract.path), "truth": str(truth_path) if truth_path else None,
+        "auth": _auth(frames, contract, key_file),
         "frames": len(frames), "duration_s": duration,
         "bad_frames": int(sum(kinds.values())), "bad_frame_kinds": kinds,
         "lost_frames": int(decoded.receiver["lost_frames"]),
@@ -186,11 +187,23 @@ def make_plots(out, decoded, st, info, ctrl, friction, timing):
     return [str(p) for p in written], notes
 
 
+def _auth(frames, contract, key_file):
+    """With a key (--key-file, or HIL_SECOC_KEY_FILE): the authentication of the run (tools/analysis/auth.py)."""
+    from dbc import secoc
+    key = secoc.key_from(key_file)
+    if key is None:
+        return None
+    from tools.analysis.auth import auth_check
+    return auth_check(frames, contract, key)
+
+
 def main(args) -> int:
+    from dbc.secoc import KeyFileError
     try:
         result = analyze(args.trace, getattr(args, "dbc", None), getattr(args, "truth", None),
-                         getattr(args, "plots", None), warmup_s=float(getattr(args, "warmup", None) or 0.0))
-    except (AnalyzeError, ContractError) as exc:
+                         getattr(args, "plots", None), warmup_s=float(getattr(args, "warmup", None) or 0.0),
+                         key_file=getattr(args, "key_file", None))
+    except (AnalyzeError, ContractError, KeyFileError) as exc:
         print(f"hil analyze: {exc}", file=sys.stderr)
         return 2
     if result["accepted_frames"] == 0:

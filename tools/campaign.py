@@ -144,7 +144,9 @@ def main(args) -> int:
         if faults:
             from tools.faults import parse_spec
             parse_spec(faults)                 # a bad spec is a usage error before anything starts
-        summary = campaign(args.set, controllers, args.mode, args.workers, args.output, scenarios, args.scheduler, faults)
+        from tools.session import secure_profile
+        with secure_profile(getattr(args, "secure", False)):      # LocalCluster workers inherit HIL_SECOC_KEY_FILE
+            summary = campaign(args.set, controllers, args.mode, args.workers, args.output, scenarios, args.scheduler, faults)
     except ValueError as exc:
         print(f"hil campaign: {exc}", file=sys.stderr)
         return 2

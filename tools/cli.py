@@ -16,6 +16,7 @@ from tools.commands import (
     identify,
     monitor,
     record,
+    security,
     solver_bench,
     studies,
     timing_bench,
@@ -38,6 +39,8 @@ DESCRIPTION = """User tools of the HIL NMPC prototype.
   dbc-report    messages, senders, cycle times, bus load, unprotected messages
   faults        a gateway between an ECU-side and a plant-side bus that drops, delays, duplicates... frames
   fault-campaign  the standard fault matrix through the gateway; table, results.json and a plot
+  keygen        make a key file for the SecOC-style profile (--key-file / HIL_SECOC_KEY_FILE, --secure)
+  attack        forged, replayed and flooded frames and foreign joins against live runs; table, results.json, PNG
   timing-bench  the demo N times: latency, period jitter, solve time per run, against the targets
   solver-bench  the C solver alone on a recorded closed-loop sequence: phase times, iterations, solution check
   bench         closed loop in one process against the plant model (no bus): solve times and KPIs
@@ -46,7 +49,7 @@ Bus specs (--bus): socketcan:vcan0 | loopback[:PORT] | auto | interface=NAME,cha
 """
 
 COMMANDS = (demo, record, analyze, campaign, studies, identify, monitor, vcan, bus_check, dbc_report, faults, fault_campaign,
-            timing_bench, solver_bench, bench)
+            security, timing_bench, solver_bench, bench)
 
 
 def build_parser() -> argparse.ArgumentParser:

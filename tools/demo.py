@@ -61,13 +61,16 @@ def demo(bus="auto", scenario="nominal", controller="planar", out_dir="out/demo"
         "fault_cycles": ecu["fault_cycles"], "faults": faults,
         "faults_done": (run["gateway"] or {}).get("faults_total") if faults is not None else None, "rt": ecu["rt"],
         "trace": run["trace"], "truth": run["truth"], "plots": str(out / "plots"),
+        "secure": analysis.get("auth") is not None, "auth": analysis.get("auth"),
     }
     return report
 
 
 def main(args) -> int:
+    from tools.session import secure_profile
     try:
-        report = demo(args.bus, args.scenario, args.controller, args.output, faults=getattr(args, "faults", None))
+        with secure_profile(getattr(args, "secure", False)):
+            report = demo(args.bus, args.scenario, args.controller, args.output, faults=getattr(args, "faults", None))
     except (BusSpecError, RuntimeError, ValueError) as exc:
         print(f"hil demo: {exc}", file=sys.stderr)
         return 2
@@ -86,9 +89,17 @@ max gap {report['period_ms_max_gap']:.2f} ms
   latency tick->command p99 {report['latency_ms_p99']:.3f} ms, input age p99 {report['input_age_ms_p99']:.2f} ms
   solve time p50 {report['solve_ms_p50']:.3f} ms, p99 {report['solve_ms_p99']:.3f} ms, max {report['solve_ms_max']:.3f} ms \
 (preparation + feedback); feedback after the tick p50 {report['feedback_ms_p50']:.3f} ms, p99 {report['feedback_ms_p99']:.3f} ms
-  scheduling: {report['rt']['sched']}{_faults_line(report)}
+  scheduling: {report['rt']['sched']}{_faults_line(report)}{_auth_line(report)}
   trace {report['trace']} (candump -L), truth {report['truth']}, plots {report['plots']}/""")
     return 0
+
+
+def _auth_line(report) -> str:
+    auth = report.get("auth")
+    if auth is None:
+        return ""
+    return (f"\n  SecOC profile on: verified samples {auth['verified']}, authentication failures {auth['failures_total']}, "
+            f"integrity of the authenticated stream {auth['integrity']}")
 
 
 def _faults_line(report) -> str:

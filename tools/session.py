@@ -27,9 +27,11 @@ def free_port() -> int:
 
 
 @contextmanager
-def bus_for_run(spec: str, servers: list | None = None):
+def bus_for_run(spec: str, servers: list | None = None, log_path=None):
     """Yield a concrete bus spec; a loopback bus gets its own server for the run (stopped after;
-    its process is appended to `servers` when given, for tests that kill it)."""
+    its process is appended to `servers` when given, for tests that kill it), which admits only
+    clients with this run's token (HIL_BUS_TOKEN, set here for the run and inherited by the
+    processes it starts); refusals go to `log_path`."""
     spec = resolve(spec)
     if not spec.startswith("loopback"):
         yield spec
@@ -38,7 +40,14 @@ def bus_for_run(spec: str, servers: list | None = None):
     port = parse(spec)["_port"]
     if loopback.is_listening(port):          # somebody else's bus: use a private one instead
         port = free_port()
-    proc = subprocess.Popen([PY, "-m", "dbc.loopback", "--port", str(port), "--idle-exit-s", "-1"],
+    with loopback.run_token(), _server(port, servers, log_path) as served:
+        yield served
+
+
+@contextmanager
+def _server(port: int, servers: list | None, log_path):
+    log = ["--log", str(log_path)] if log_path else []
+    proc = subprocess.Popen([PY, "-m", "dbc.loopback", "--port", str(port), "--idle-exit-s", "-1", *log],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     if servers is not None:
         servers.append(proc)
@@ -53,6 +62,31 @@ def bus_for_run(spec: str, servers: list | None = None):
             proc.wait(5)
         except subprocess.TimeoutExpired:
             proc.kill()
+
+
+@contextmanager
+def secure_profile(on: bool = True):
+    """`--secure` of demo, campaign and timing-bench: the SecOC profile on for the processes started
+    inside (HIL_SECOC_KEY_FILE); the key is the one already given there, else a fresh one in a private
+    temporary directory, deleted after. Yields the key file (None when off)."""
+    import shutil
+    import tempfile
+
+    from dbc import secoc
+    if not on:
+        yield None
+        return
+    if os.environ.get(secoc.KEY_ENV):
+        secoc.load_key(os.environ[secoc.KEY_ENV])        # a bad key file is an error before anything starts
+        yield os.environ[secoc.KEY_ENV]
+        return
+    keydir = tempfile.mkdtemp(prefix="hil-key-")
+    try:
+        os.environ[secoc.KEY_ENV] = str(secoc.keygen(Path(keydir) / "key"))
+        yield os.environ[secoc.KEY_ENV]
+    finally:
+        os.environ.pop(secoc.KEY_ENV, None)
+        shutil.rmtree(keydir, ignore_errors=True)
 
 
 def _start(args, log_path: Path, **kw):
@@ -85,26 +119,33 @@ def run_session(bus_spec: str, scenario: str, controller: str, out_dir, lockstep
                 ecu_args=(), plant_args=(), record: bool = True, truth: bool = True,
                 plant_timeout_s: float = 120.0, kill_ecu_at_s: float | None = None,
                 faults: str | None = None, kill_bus_at_s: float | None = None, seed: int = 0,
-                from_scenario_start: bool = False, ecu_exit_wait_s: float = 0.0) -> dict:
+                from_scenario_start: bool = False, ecu_exit_wait_s: float = 0.0, key_file=None,
+                attacker: list | None = None) -> dict:
     """Run plant + ECU (+ recorder) to the end of the scenario. Returns paths and both summaries.
     `faults`: a fault spec (tools.faults) for the gateway between the ECU's bus and the plant's,
     with `seed`; None: one bus, no gateway.
     `kill_ecu_at_s` / `kill_bus_at_s`: test hooks, SIGKILL the ECU / the (plant-side) bus server
     this many wall seconds after the plant starts, or after its scenario starts with
     `from_scenario_start`. `ecu_exit_wait_s`: after the plant ends, give the ECU this long to end
-    on its own before SIGTERM (a bus that failed)."""
+    on its own before SIGTERM (a bus that failed). `key_file`: the SecOC profile on for ECU and plant
+    (HIL_SECOC_KEY_FILE). `attacker`: argv of a process started on the plant's bus when the
+    scenario starts and stopped at its end (hil attack); its log is attacker.txt."""
     from ecu import codegen
     codegen.build(controller, progress=True)     # a no-op when cached; never inside the timed run
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    if key_file is not None:
+        from dbc.secoc import KEY_ENV
+        env[KEY_ENV] = str(key_file)
     paths = {"trace": out / "trace.log", "truth": out / "truth.csv", "ecu_summary": out / "ecu.json",
              "plant_summary": out / "plant.json", "gateway_summary": out / "gateway.json"}
     for p in paths.values():
         if p.exists():
             p.unlink()
     procs, servers, events = [], [], {}
-    with bus_for_run(bus_spec, servers) as spec, _ecu_side(spec, faults, servers) as ecu_spec:
+    with bus_for_run(bus_spec, servers, out / "bus.txt") as spec, _ecu_side(spec, faults, servers) as ecu_spec:
+        env.update({k: v for k, v in os.environ.items() if k == "HIL_BUS_TOKEN"})    # this run's bus token
         try:
             if faults is not None:
                 gw, log = _start([PY, "-m", "tools.cli", "faults", "--ecu-bus", ecu_spec, "--plant-bus", spec,
@@ -140,6 +181,12 @@ def run_session(bus_spec: str, scenario: str, controller: str, out_dir, lockstep
                 if t_ref is None and "scenario starts" in plant_log.read_text(errors="replace"):
                     t_ref = now
                     events["scenario_start_monotonic"] = now
+                if attacker and "attacker" not in events and "scenario_start_monotonic" in events:
+                    from dbc.secoc import KEY_ENV
+                    att, log = _start([*attacker, "--bus", spec], out / "attacker.txt",
+                                      env={k: v for k, v in env.items() if k != KEY_ENV})     # never the key
+                    procs.append((att, log))
+                    events["attacker"] = time.monotonic()
                 if t_ref is not None:
                     if kill_ecu_at_s is not None and "ecu_kill_monotonic" not in events and now - t_ref > kill_ecu_at_s:
                         ecu.kill()

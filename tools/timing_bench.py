@@ -74,8 +74,11 @@ def bench(runs: int, scenario: str, controller: str, out: Path, bus: str = "loop
 def main(args) -> int:
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
+    from tools.session import secure_profile
     try:
-        report = bench(args.runs, args.scenario, args.controller, out, args.bus, args.ecu_arg or ())
+        with secure_profile(getattr(args, "secure", False)):
+            report = bench(args.runs, args.scenario, args.controller, out, args.bus, args.ecu_arg or ())
+        report["secure"] = bool(getattr(args, "secure", False))
     except (RuntimeError, ValueError) as exc:
         print(f"hil timing-bench: {exc}", file=sys.stderr)
         return 2

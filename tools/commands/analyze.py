@@ -7,6 +7,9 @@ def add_subparser(sub):
     p.add_argument("--plots", default=None, metavar="DIR", help="write PNG plots to DIR")
     p.add_argument("--warmup", type=float, default=0.0, metavar="S",
                    help="leave the first S seconds out of the ECU timing statistics")
+    p.add_argument("--key-file", default=None, metavar="FILE",
+                   help="verify the SecOC authenticators with this key: authentication failures and the authenticated "
+                        "stream's integrity in 'auth' (default $HIL_SECOC_KEY_FILE)")
     p.set_defaults(func=_run)
 
 

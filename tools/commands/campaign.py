@@ -9,6 +9,8 @@ def add_subparser(sub):
                    help="every run behind the fault gateway (`hil faults --help`), e.g. drop=VEH_*:0.10")
     _engine(p)
     p.add_argument("-o", "--output", required=True, metavar="DIR")
+    p.add_argument("--secure", action="store_true",
+                   help="the SecOC-style profile on for ECU and plant (HIL_SECOC_KEY_FILE, else a fresh key for this command)")
     p.add_argument("--json", action="store_true", help="print runs, failed, wall_s, runs_per_s, workers, results, table")
     p.set_defaults(func=_run)
 

@@ -8,6 +8,8 @@ def add_subparser(sub):
     add_controller_argument(p)
     p.add_argument("-o", "--output", default="out/demo", help="directory for trace, truth, summaries, plots")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--secure", action="store_true",
+                   help="the SecOC-style profile on for ECU and plant (HIL_SECOC_KEY_FILE, else a fresh key for this command)")
     p.add_argument("--faults", default=None, metavar="SPEC",
                    help="run the ECU behind the fault gateway (`hil faults --help`), e.g. drop=VEH_*:0.10")
     p.set_defaults(func=_run)

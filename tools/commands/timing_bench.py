@@ -11,6 +11,8 @@ def add_subparser(sub):
     p.add_argument("--ecu-arg", action="append", metavar="ARG",
                    help="pass ARG to `ecu run` (repeatable), e.g. --ecu-arg=--speculate-lead-ms=0")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--secure", action="store_true",
+                   help="the SecOC-style profile on for ECU and plant (HIL_SECOC_KEY_FILE, else a fresh key for this command)")
     p.set_defaults(func=_run)
 
 
