@@ -21,6 +21,7 @@ import logging
 import os
 import re
 import secrets
+import signal
 import socket
 import sys
 import threading
@@ -128,6 +129,10 @@ def is_listening(port: int, timeout_s: float = 0.2) -> bool:
         return sock.connect_ex((HOST, port)) == 0
 
 
+def _terminate(signum, frame):
+    raise KeyboardInterrupt
+
+
 def serve(port: int = DEFAULT_PORT, idle_exit_s: float | None = 5.0, channel: str = "hil", token: str | None = None,
           log_path: str | None = None) -> int:
     from dbc.process import RT_PRIORITY_BUS, set_fifo
@@ -148,6 +153,7 @@ def serve(port: int = DEFAULT_PORT, idle_exit_s: float | None = 5.0, channel: st
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
         with os.fdopen(fd, "w") as f:
             f.write(token)
+    signal.signal(signal.SIGTERM, _terminate)     # a normal stop: the token file goes with the server
     thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2}, daemon=True)
     thread.start()
     print(f"loopback bus ready on ws://{HOST}:{port}/ ({sched})", flush=True)

@@ -24,12 +24,14 @@ import can
 
 from dbc import messages
 from dbc.codec import Packer, load_contract
+from dbc.limits import BRAKE_TORQUE_RATE_MAX_NMPS, ECU_CYCLE_S, ROAD_WHEEL_RATE_MAX_RADPS
 
 CASES = ("bad_crc", "replay_same", "replay_ahead", "forge_brake", "forge_brake_steer", "forge_state", "flood",
          "join_no_token", "join_browser_origin")
 FORGED_BRAKE_NM = 4899.6           # front-left brake near its maximum (issue #12's first attack)
 FORGED_ANGLE_RAD = -0.1978         # near full lock
 FORGED_X_OFFSET_M = -30.0          # forged state: the car 30 m behind where it is
+RAMP_FRACTION = 0.9                # forged commands move at this fraction of the rate limits
 REPLAY_RECORD_S = 1.0              # replay cases record this long before replaying
 REPLAY_AHEAD_CYCLES = 20
 FLOOD_RATE_HZ = 2000.0
@@ -59,6 +61,7 @@ class Attacker:
         self._cmd = {}                # genuine command frames of the open cycle
         self._veh = {}                # genuine VEH frames of the open sample
         self._replay_i = 0
+        self._forged = None            # [angle, front-left torque] of the last forged command
         self._state_ids = {self.ids[n] for n in messages.STATE_MESSAGES}
         self.seen_cmd_auth = self.seen_state_auth = False
 
@@ -136,8 +139,19 @@ class Attacker:
         cycle = int(steer["ecu_cycle"])
         angle = float(steer["road_wheel_angle_cmd"])
         if self.case in ("forge_brake", "forge_brake_steer"):
-            forged = messages.Command(cycle + 1, FORGED_ANGLE_RAD if self.case == "forge_brake_steer" else angle,
-                                      (FORGED_BRAKE_NM, 0.0, 0.0, 0.0))
+            # towards the forged target as fast as the gate's rate limits let a command move (a smart
+            # attacker: a jump would be refused as brake_rate / angle_rate)
+            brake = self.contract.decode_raw(self.ids["ECU_BRAKE_CMD"], cmd["brake"])
+            if self._forged is None:
+                self._forged = [angle, float(brake["brake_torque_cmd_fl"])]
+            step_nm = BRAKE_TORQUE_RATE_MAX_NMPS[0] * ECU_CYCLE_S * RAMP_FRACTION
+            step_rad = ROAD_WHEEL_RATE_MAX_RADPS * ECU_CYCLE_S * RAMP_FRACTION
+            self._forged[1] = min(FORGED_BRAKE_NM, self._forged[1] + step_nm)
+            if self.case == "forge_brake_steer":
+                self._forged[0] = max(FORGED_ANGLE_RAD, self._forged[0] - step_rad)
+            else:
+                self._forged[0] = angle
+            forged = messages.Command(cycle + 1, self._forged[0], (self._forged[1], 0.0, 0.0, 0.0))
             self._inject_command(messages.command_frames(self.packer, forged), now)
         elif self.case == "replay_same":
             # an old genuine cycle whose alive counter is the next one's: the E2E counter check passes

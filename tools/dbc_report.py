@@ -15,19 +15,24 @@ def frame_bits_worst_case(data_bytes: int, extended_id: bool = False) -> int:
 
 
 def report(dbc_path=None, bitrate: int = BITRATE) -> dict:
+    from dbc.secoc import groups
     contract = load_contract(str(dbc_path) if dbc_path else None)
-    messages, total = [], 0.0
+    authenticators = set(groups(contract))        # sent only with the SecOC profile on
+    messages, total, secoc_load = [], 0.0, 0.0
     for spec in sorted(contract.specs.values(), key=lambda s: s.frame_id):
         bits = frame_bits_worst_case(spec.length)
         load = 100.0 * bits / spec.cycle_time_s / bitrate if spec.cycle_time_s else 0.0
         total += load
-        messages.append({"name": spec.name, "id": f"0x{spec.frame_id:03X}", "dlc": spec.length,
+        if spec.name in authenticators:
+            secoc_load += load
+        messages.append({"secoc_authenticator": spec.name in authenticators, "name": spec.name, "id": f"0x{spec.frame_id:03X}", "dlc": spec.length,
                          "senders": list(spec.senders), "cycle_time_ms": spec.cycle_time_s * 1000 if spec.cycle_time_s else None,
                          "e2e_data_id": spec.data_id, "frame_bits_worst_case": bits, "bus_load_pct": round(load, 3),
                          "signals": len(spec.db_message.signals)})
     unprotected = [m["name"] for m in messages if m["cycle_time_ms"] and m["e2e_data_id"] is None]
     return {"dbc": str(contract.path.name), "bitrate": bitrate, "messages": messages,
-            "bus_load_pct": round(total, 2), "unprotected": unprotected}
+            "bus_load_pct": round(total, 2), "bus_load_pct_profile_off": round(total - secoc_load, 2),
+            "bus_load_pct_secoc": round(secoc_load, 2), "unprotected": unprotected}
 
 
 def main(args) -> int:
@@ -40,5 +45,7 @@ def main(args) -> int:
     for m in result["messages"]:
         print(f"{m['name']:<16}{m['id']:>7}{','.join(m['senders']):>8}{m['cycle_time_ms'] or '-':>10}"
               f"{m['e2e_data_id'] if m['e2e_data_id'] is not None else '-':>9}{m['bus_load_pct']:>9.2f}")
-    print(f"total periodic bus load {result['bus_load_pct']:.2f} %; unprotected periodic messages: {result['unprotected'] or 'none'}")
+    print(f"total periodic bus load {result['bus_load_pct']:.2f} % with the SecOC profile on "
+          f"({result['bus_load_pct_profile_off']:.2f} % off, authenticators {result['bus_load_pct_secoc']:.2f} %); "
+          f"unprotected periodic messages: {result['unprotected'] or 'none'}")
     return 0

@@ -12,6 +12,11 @@ def add_subparser(sub):
     p.add_argument("--cases", default=None, help="comma-separated subset of the cases")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_attack)
+    p = sub.add_parser("secoc-bench", help="what the SecOC profile costs: sign / verify time, added latency per cycle, bus load")
+    p.add_argument("--n", type=int, default=2000, help="operations per timed block")
+    p.add_argument("--repeat", type=int, default=7, help="timed blocks (the median is reported)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_bench)
 
 
 def _keygen(args) -> int:
@@ -29,3 +34,8 @@ def _keygen(args) -> int:
 def _attack(args) -> int:
     from tools import attack
     return attack.main(args)
+
+
+def _bench(args) -> int:
+    from tools import secoc_bench
+    return secoc_bench.main(args)
