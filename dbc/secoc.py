@@ -174,6 +174,7 @@ class SecureInput:
         self._mac = _Mac(key)
         self._member = {self.contract.spec(n).frame_id: (a, n) for a, names in self.groups.items() for n in names}
         self._auth_ids = {self.contract.spec(a).frame_id: a for a in self.groups}
+        self._data_ids = {n: self.contract.spec(n).data_id for names in self.groups.values() for n in names}
         self._held = {a: {} for a in self.groups}     # authenticator -> {message: frame}
         self._last = {a: None for a in self.groups}    # last accepted full freshness
         self.failures = Counter({k: 0 for k in AUTH_FAIL_KINDS})
@@ -188,6 +189,8 @@ class SecureInput:
         member = self._member.get(fid)
         if member is not None:
             auth, name = member
+            if len(frame.data) != 8 or not e2e.check(self._data_ids[name], frame.data):
+                return [frame]      # the E2E receiver refuses and counts it; held, it would void the genuine sample
             held = self._held[auth]
             if name in held:
                 self.failures["unauthenticated"] += 1

@@ -61,6 +61,7 @@ class Attacker:
         self._cmd = {}                # genuine command frames of the open cycle
         self._veh = {}                # genuine VEH frames of the open sample
         self._replay_i = 0
+        self.stop_requested = False    # SIGTERM (the run ended first): stop and write the summary
         self._forged = None            # [angle, front-left torque] of the last forged command
         self._state_ids = {self.ids[n] for n in messages.STATE_MESSAGES}
         self.seen_cmd_auth = self.seen_state_auth = False
@@ -80,7 +81,7 @@ class Attacker:
 
     def run(self) -> None:
         next_periodic = time.monotonic()
-        while time.monotonic() < self.t_end:
+        while time.monotonic() < self.t_end and not self.stop_requested:
             frame = self.bus.recv(0.001 if self.case in ("flood", "bad_crc") else 0.05)
             now = time.monotonic()
             if frame is not None:
@@ -239,8 +240,10 @@ def main(argv=None) -> int:
         summary["injected"] = 1
     else:
         from dbc.bus import open_bus
+        from dbc.process import stop_on_signals
         bus = open_bus(args.bus)
         attacker = Attacker(bus, args.case, args.start_s, args.duration_s)
+        stop_on_signals(attacker)
         try:
             attacker.run()
         finally:

@@ -137,3 +137,15 @@ def test_keygen_and_load(tmp_path, monkeypatch):
     assert secoc.key_from(None) == secoc.load_key(path)
     monkeypatch.delenv(secoc.KEY_ENV)
     assert secoc.key_from(None) is None
+
+
+def test_a_bad_crc_frame_is_not_held_and_does_not_void_the_genuine_sample():
+    packer = _signed_packer()
+    sec = secoc.SecureInput(KEY, ("VEH_AUTH",))
+    frames = _sample(packer, 1)
+    bad = bytearray(frames[2].data)
+    bad[7] ^= 0xFF
+    garbage = can.Message(arbitration_id=frames[2].arbitration_id, data=bytes(bad), is_extended_id=False)
+    out = _feed_all(sec, frames[:-1]) + sec.feed(garbage)
+    assert out == [garbage]                                  # passed on: the E2E receiver counts it as crc
+    assert len(sec.feed(frames[-1])) == 6 and sec.failures_total == 0
