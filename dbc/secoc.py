@@ -18,6 +18,7 @@ printed, logged or written to a trace. Profile off (no key) stays the default.
 """
 
 import hmac
+import itertools
 import os
 import secrets
 from collections import Counter
@@ -42,6 +43,8 @@ WINDOW_ATTRIBUTE = "SecOCFreshnessWindow"
 # frame replaced or dropped without ever being verified; format: an authenticator with a bad DLC or CRC
 AUTH_FAIL_KINDS = ("mac", "stale", "incomplete", "unauthenticated", "format")
 REPO_ROOT = Path(__file__).resolve().parents[1]
+HOLD_CANDIDATES = 3      # frames held per message: a forger's frames of the same sample do not push the genuine one out
+MAX_TRIES = 16           # MAC checks per authenticator at most (combinations of the held candidates, newest first)
 
 
 class KeyFileError(ValueError):
@@ -162,7 +165,7 @@ class Signer:
 
 class SecureInput:
     """Receiver side, in front of the E2E receiver: frames of the groups in `verify` are held (the
-    latest per message) until their authenticator verifies, then passed on in group order; other
+    latest HOLD_CANDIDATES per message) until their authenticator verifies, then passed on in group order; other
     frames pass at once. A forged frame therefore never moves the E2E receiver's counters either,
     so a forger cannot lock the genuine stream out by counter pre-emption."""
 
@@ -175,7 +178,7 @@ class SecureInput:
         self._member = {self.contract.spec(n).frame_id: (a, n) for a, names in self.groups.items() for n in names}
         self._auth_ids = {self.contract.spec(a).frame_id: a for a in self.groups}
         self._data_ids = {n: self.contract.spec(n).data_id for names in self.groups.values() for n in names}
-        self._held = {a: {} for a in self.groups}     # authenticator -> {message: frame}
+        self._held = {a: {} for a in self.groups}     # authenticator -> {message: [frames, newest last]}
         self._last = {a: None for a in self.groups}    # last accepted full freshness
         self.failures = Counter({k: 0 for k in AUTH_FAIL_KINDS})
         self.verified = Counter()
@@ -191,10 +194,11 @@ class SecureInput:
             auth, name = member
             if len(frame.data) != 8 or not e2e.check(self._data_ids[name], frame.data):
                 return [frame]      # the E2E receiver refuses and counts it; held, it would void the genuine sample
-            held = self._held[auth]
-            if name in held:
+            held = self._held[auth].setdefault(name, [])
+            held.append(frame)
+            if len(held) > HOLD_CANDIDATES:
+                del held[0]
                 self.failures["unauthenticated"] += 1
-            held[name] = frame
             return []
         auth = self._auth_ids.get(fid)
         if auth is None:
@@ -209,8 +213,8 @@ class SecureInput:
         word = int.from_bytes(data, "little")
         fv_low, mac, counter = word & FRESHNESS_MASK, (word >> FRESHNESS_BITS) & ((1 << MAC_BITS) - 1), data[6] >> 4
         held = self._held[auth]
-        frames = [held.get(n) for n in self.groups[auth]]
-        if any(f is None or len(f.data) != 8 or f.data[6] >> 4 != counter for f in frames):
+        candidates = [[f for f in reversed(held.get(n, ())) if f.data[6] >> 4 == counter] for n in self.groups[auth]]
+        if not all(candidates):
             self.failures["incomplete"] += 1
             return []
         last = self._last[auth]
@@ -222,16 +226,23 @@ class SecureInput:
                 self.failures["stale"] += 1
                 return []
             freshness = last + delta
-        expected = self._mac.truncated(spec.data_id, freshness, (f.data for f in frames))
-        if not hmac.compare_digest(expected.to_bytes(4, "big"), mac.to_bytes(4, "big")):
+        given = mac.to_bytes(4, "big")
+        # the newest frame of each message first; a forger's frames interleaved with the genuine ones
+        # (same counter) leave the genuine sample among the first MAX_TRIES combinations
+        for frames in itertools.islice(itertools.product(*candidates), MAX_TRIES):
+            expected = self._mac.truncated(spec.data_id, freshness, (f.data for f in frames))
+            if hmac.compare_digest(expected.to_bytes(4, "big"), given):
+                break
+        else:
             self.failures["mac"] += 1
             return []
+        self.failures["unauthenticated"] += sum(len(v) for v in held.values()) - len(frames)
         if last is not None:
             self.gaps[auth] += freshness - last - 1       # genuine samples that never verified here
         self._last[auth] = freshness
         self.verified[auth] += 1
         held.clear()
-        return frames
+        return list(frames)
 
     @property
     def failures_total(self) -> int:

@@ -149,3 +149,15 @@ def test_a_bad_crc_frame_is_not_held_and_does_not_void_the_genuine_sample():
     out = _feed_all(sec, frames[:-1]) + sec.feed(garbage)
     assert out == [garbage]                                  # passed on: the E2E receiver counts it as crc
     assert len(sec.feed(frames[-1])) == 6 and sec.failures_total == 0
+
+
+def test_forged_frames_interleaved_with_the_genuine_sample_do_not_void_it():
+    packer, plain = _signed_packer(), Packer(signer=None)
+    sec = secoc.SecureInput(KEY, ("VEH_AUTH",))
+    genuine = _sample(packer, 3)
+    forged = messages.state_frames(plain, _state(30, x=-30.0), 1e-3, 3)       # same counter, E2E valid
+    mixed = [genuine[0], forged[0], genuine[1], genuine[2], forged[2], forged[1], genuine[3], genuine[4], genuine[5]]
+    assert _feed_all(sec, mixed) == []
+    out = sec.feed(genuine[6])
+    assert [bytes(f.data) for f in out] == [bytes(f.data) for f in genuine[:6]]
+    assert sec.failures["mac"] == 0 and sec.failures["unauthenticated"] == 3
