@@ -25,12 +25,12 @@ def add_key_argument(parser) -> None:
                         help="SecOC-style authentication with this key (`hil keygen FILE`); default: $HIL_SECOC_KEY_FILE, else off")
 
 
-def configure_security(args) -> str:
-    """Turn this process's SecOC profile on or off from --key-file / HIL_SECOC_KEY_FILE; says which (never the key)."""
+def configure_security(args) -> bool:
+    """Turn this process's SecOC profile on or off from --key-file / HIL_SECOC_KEY_FILE; True when on."""
     from dbc import secoc
     key = secoc.key_from(getattr(args, "key_file", None))
     secoc.configure(key)
-    return "SecOC profile on" if key is not None else "SecOC profile off"
+    return key is not None
 
 
 def add_debug_argument(parser) -> None:

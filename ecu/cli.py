@@ -72,7 +72,8 @@ def _run(args) -> int:
 
     from dbc.cli_policy import configure_security
     from ecu import runtime
-    print(f"ecu: {configure_security(args)}", file=sys.stderr, flush=True)
+    if configure_security(args):          # off (the default) says nothing
+        print("ecu: SecOC profile on", file=sys.stderr, flush=True)
     return runtime.main(args)
 
 

@@ -55,7 +55,8 @@ def _run(args) -> int:
 
     from dbc.cli_policy import configure_security
     from plant import process
-    print(f"plant: {configure_security(args)}", file=sys.stderr, flush=True)
+    if configure_security(args):          # off (the default) says nothing
+        print("plant: SecOC profile on", file=sys.stderr, flush=True)
     return process.main(args)
 
 
