@@ -97,7 +97,11 @@ def run_case(name: str, secure: bool, out: Path) -> dict:
         if plant is None or not summary.exists():
             raise RuntimeError(f"no plant or attacker summary; see {run_dir}")
         att = json.loads(summary.read_text())
-        window = att.get("window") or (0.0, 0.0)
+        window = att.get("window")
+        t0, sim = plant.get("t0_monotonic"), plant.get("sim_time_s") or 0.0
+        if not window or window[0] is None or t0 is None or not t0 <= window[0] <= t0 + sim:
+            raise RuntimeError(f"the attack did not fall within the scenario's run (attacker window {window}, scenario from {t0} "
+                               f"for {sim} s); the machine may be overloaded")
         applied = [_round_cmd(a) for a in plant.get("gate_applied") or []]
         forged_cmd = _matched(applied, [_round_cmd(c) for c in att["commands"]], 6)
         snaps = [[t, step, round(x, 4)] for t, step, x, _ in ((ecu or {}).get("samples") or {}).get("snapshot_log") or []]

@@ -32,6 +32,7 @@ FORGED_BRAKE_NM = 4899.6           # front-left brake near its maximum (issue #1
 FORGED_ANGLE_RAD = -0.1978         # near full lock
 FORGED_X_OFFSET_M = -30.0          # forged state: the car 30 m behind where it is
 RAMP_FRACTION = 0.9                # forged commands move at this fraction of the rate limits
+JOIN_AFTER_S = 4.0                 # join cases: the attacker starts with the run; the ECU and plant are up by then
 REPLAY_RECORD_S = 1.0              # replay cases record this long before replaying
 REPLAY_AHEAD_CYCLES = 20
 FLOOD_RATE_HZ = 2000.0
@@ -52,8 +53,8 @@ class Attacker:
         self.packer = Packer()
         self.packer.signer = None         # no key: whatever the process were configured with
         self.ids = {n: self.contract.spec(n).frame_id for n in self.contract.specs}
-        self.t_start = time.monotonic() + start_s
-        self.t_end = self.t_start + duration_s
+        self.start_s, self.duration_s = start_s, duration_s
+        self.t_start = self.t_end = None   # set by the first genuine command: the run is live from there
         self.injected = 0
         self.commands = []            # [t, ecu_cycle, angle, fl, fr, rl, rr] of injected commands
         self.states = []              # [t, plant_step, x] of injected state samples
@@ -77,11 +78,11 @@ class Attacker:
         return can.Message(arbitration_id=fid, data=bytes(data), is_extended_id=False)
 
     def active(self, now: float) -> bool:
-        return self.t_start <= now < self.t_end
+        return self.t_start is not None and self.t_start <= now < self.t_end
 
     def run(self) -> None:
         next_periodic = time.monotonic()
-        while time.monotonic() < self.t_end and not self.stop_requested:
+        while (self.t_end is None or time.monotonic() < self.t_end) and not self.stop_requested:
             frame = self.bus.recv(0.001 if self.case in ("flood", "bad_crc") else 0.05)
             now = time.monotonic()
             if frame is not None:
@@ -111,6 +112,9 @@ class Attacker:
         """Follow the genuine samples; act right after each one is complete (after its authenticator
         when the run has them, so an injection never breaks the genuine sample on its way)."""
         fid, data = frame.arbitration_id, bytes(frame.data)
+        if self.t_start is None and fid == self.ids["ECU_STEER_CMD"]:
+            self.t_start = now + self.start_s
+            self.t_end = self.t_start + self.duration_s
         if fid == self.ids["ECU_BRAKE_CMD"]:
             self._cmd = {"brake": data}
         elif fid == self.ids["ECU_STEER_CMD"] and "brake" in self._cmd:
@@ -226,7 +230,7 @@ def main(argv=None) -> int:
     parser.add_argument("--case", required=True, choices=CASES)
     parser.add_argument("--bus", required=True)
     parser.add_argument("--summary", required=True)
-    parser.add_argument("--start-s", type=float, default=0.5)
+    parser.add_argument("--start-s", type=float, default=0.5, help="attack this long after the first genuine command")
     parser.add_argument("--duration-s", type=float, default=4.0)
     args = parser.parse_args(argv)
     os.environ.pop(secoc.KEY_ENV, None)
@@ -235,9 +239,10 @@ def main(argv=None) -> int:
         return 2
     summary = {"case": args.case, "injected": 0, "commands": [], "states": [], "refused": None, "detail": None}
     if args.case.startswith("join_"):
-        time.sleep(args.start_s)
+        time.sleep(args.start_s + JOIN_AFTER_S)
+        t = time.monotonic()
         summary.update(join_attempt(args.case, parse(args.bus)["_port"]))
-        summary["injected"] = 1
+        summary.update(injected=1, window=[t, t])
     else:
         from dbc.bus import open_bus
         from dbc.process import stop_on_signals

@@ -128,8 +128,8 @@ def run_session(bus_spec: str, scenario: str, controller: str, out_dir, lockstep
     this many wall seconds after the plant starts, or after its scenario starts with
     `from_scenario_start`. `ecu_exit_wait_s`: after the plant ends, give the ECU this long to end
     on its own before SIGTERM (a bus that failed). `key_file`: the SecOC profile on for ECU and plant
-    (HIL_SECOC_KEY_FILE). `attacker`: argv of a process started on the plant's bus when the
-    scenario starts and stopped at its end (hil attack); its log is attacker.txt."""
+    (HIL_SECOC_KEY_FILE). `attacker`: argv of a process started on the plant's bus before the
+    ECU and the plant, stopped at the end (hil attack); its log is attacker.txt."""
     from ecu import codegen
     codegen.build(controller, progress=True)     # a no-op when cached; never inside the timed run
     out = Path(out_dir)
@@ -158,6 +158,12 @@ def run_session(bus_spec: str, scenario: str, controller: str, out_dir, lockstep
                                   out / "recorder.txt", env=env)
                 procs.append((rec, log))
                 _wait_for_line(out / "recorder.txt", "recording", rec, 30)
+            if attacker:
+                from dbc.secoc import KEY_ENV
+                att, log = _start([*attacker, "--bus", spec], out / "attacker.txt",
+                                  env={k: v for k, v in env.items() if k != KEY_ENV})     # never the key
+                procs.append((att, log))
+                events["attacker"] = time.monotonic()
             mode = ["--lockstep"] if lockstep else []
             ecu, log = _start([PY, "-m", "ecu.cli", "run", "--bus", ecu_spec, "--controller", controller,
                                "--summary", str(paths["ecu_summary"]), *mode, *ecu_args], out / "ecu.txt", env=env)
@@ -181,12 +187,6 @@ def run_session(bus_spec: str, scenario: str, controller: str, out_dir, lockstep
                 if t_ref is None and "scenario starts" in plant_log.read_text(errors="replace"):
                     t_ref = now
                     events["scenario_start_monotonic"] = now
-                if attacker and "attacker" not in events and "scenario_start_monotonic" in events:
-                    from dbc.secoc import KEY_ENV
-                    att, log = _start([*attacker, "--bus", spec], out / "attacker.txt",
-                                      env={k: v for k, v in env.items() if k != KEY_ENV})     # never the key
-                    procs.append((att, log))
-                    events["attacker"] = time.monotonic()
                 if t_ref is not None:
                     if kill_ecu_at_s is not None and "ecu_kill_monotonic" not in events and now - t_ref > kill_ecu_at_s:
                         ecu.kill()
