@@ -44,7 +44,8 @@ WINDOW_ATTRIBUTE = "SecOCFreshnessWindow"
 AUTH_FAIL_KINDS = ("mac", "stale", "incomplete", "unauthenticated", "format")
 REPO_ROOT = Path(__file__).resolve().parents[1]
 HOLD_CANDIDATES = 3      # frames held per message: a forger's frames of the same sample do not push the genuine one out
-MAX_TRIES = 16           # MAC checks per authenticator at most (combinations of the held candidates, newest first)
+MAX_TRIES = 64           # MAC checks per authenticator at most (combinations of the held candidates, newest first):
+                         # 2^6, every mix of a genuine and a forged frame for each of the six VEH messages; ~1.5 ms at worst
 
 
 class KeyFileError(ValueError):
@@ -228,7 +229,7 @@ class SecureInput:
             freshness = last + delta
         given = mac.to_bytes(4, "big")
         # the newest frame of each message first; a forger's frames interleaved with the genuine ones
-        # (same counter) leave the genuine sample among the first MAX_TRIES combinations
+        # (same counter) leave the genuine sample among the first MAX_TRIES combinations (one in 716 was lost at 16)
         for frames in itertools.islice(itertools.product(*candidates), MAX_TRIES):
             expected = self._mac.truncated(spec.data_id, freshness, (f.data for f in frames))
             if hmac.compare_digest(expected.to_bytes(4, "big"), given):

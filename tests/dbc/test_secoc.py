@@ -161,3 +161,12 @@ def test_forged_frames_interleaved_with_the_genuine_sample_do_not_void_it():
     out = sec.feed(genuine[6])
     assert [bytes(f.data) for f in out] == [bytes(f.data) for f in genuine[:6]]
     assert sec.failures["mac"] == 0 and sec.failures["unauthenticated"] == 3
+
+
+def test_every_frame_of_the_sample_followed_by_a_forged_one_still_verifies():
+    packer, plain = _signed_packer(), Packer(signer=None)
+    sec = secoc.SecureInput(KEY, ("VEH_AUTH",))
+    genuine = _sample(packer, 4)
+    forged = messages.state_frames(plain, _state(40, x=-30.0), 1e-3, 4)
+    mixed = [f for pair in zip(genuine[:6], forged) for f in pair]       # the forged frame is always the newest
+    assert _feed_all(sec, mixed) == [] and len(sec.feed(genuine[6])) == 6 and sec.failures["mac"] == 0
