@@ -8,7 +8,8 @@ It models a node that is already on the bus (it has the bus token, as a compromi
 a real CAN bus would have the wires): bad_crc, replay_same, replay_ahead, forge_brake,
 forge_brake_steer, forge_state, flood. The join_* cases instead try to join the loopback bus
 without the token, or with the token and a browser Origin, and report whether they were
-refused. The summary lists every injected command and state sample (decoded, with the
+refused (to time the attempt within the live run they first watch the bus with the run's token
+until the ECU's first command, then leave it). The summary lists every injected command and state sample (decoded, with the
 monotonic time it was sent), which the harness matches against what the gate applied and
 what the ECU took as its state.
 """
@@ -32,7 +33,6 @@ FORGED_BRAKE_NM = 4899.6           # front-left brake near its maximum (issue #1
 FORGED_ANGLE_RAD = -0.1978         # near full lock
 FORGED_X_OFFSET_M = -30.0          # forged state: the car 30 m behind where it is
 RAMP_FRACTION = 0.9                # forged commands move at this fraction of the rate limits
-JOIN_AFTER_S = 4.0                 # join cases: the attacker starts with the run; the ECU and plant are up by then
 REPLAY_RECORD_S = 1.0              # replay cases record this long before replaying
 REPLAY_AHEAD_CYCLES = 20
 FLOOD_RATE_HZ = 2000.0
@@ -40,8 +40,8 @@ BAD_CRC_RATE_HZ = 100.0
 
 
 def _command_key(brake: bytes, steer: bytes, contract) -> list:
-    b = contract.decode_raw(0x100, brake)
-    s = contract.decode_raw(0x101, steer)
+    b = contract.decode_raw(contract.spec("ECU_BRAKE_CMD").frame_id, brake)
+    s = contract.decode_raw(contract.spec("ECU_STEER_CMD").frame_id, steer)
     return [int(s["ecu_cycle"]), round(s["road_wheel_angle_cmd"], 6),
             *(round(b[f"brake_torque_cmd_{w}"], 3) for w in ("fl", "fr", "rl", "rr"))]
 
@@ -223,6 +223,23 @@ def join_attempt(case: str, port: int) -> dict:
     return {"refused": status != 101, "detail": f"HTTP {status} to an upgrade with Origin http://evil.example and the right token"}
 
 
+def _wait_for_live_run(spec: str, start_s: float, timeout_s: float = 60.0) -> None:
+    """Join cases: wait, as an observer with the run's token, until the ECU's first command is on the
+    bus and then `start_s`, so that the attempt falls within the live run; then leave the bus."""
+    from dbc.bus import open_bus
+    probe = open_bus(spec)
+    steer = load_contract().spec("ECU_STEER_CMD").frame_id
+    deadline = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < deadline:
+            frame = probe.recv(0.1)
+            if frame is not None and frame.arbitration_id == steer:
+                break
+    finally:
+        probe.shutdown()
+    time.sleep(start_s)
+
+
 def main(argv=None) -> int:
     from dbc import secoc
     from dbc.bus import parse
@@ -239,7 +256,7 @@ def main(argv=None) -> int:
         return 2
     summary = {"case": args.case, "injected": 0, "commands": [], "states": [], "refused": None, "detail": None}
     if args.case.startswith("join_"):
-        time.sleep(args.start_s + JOIN_AFTER_S)
+        _wait_for_live_run(args.bus, args.start_s)
         t = time.monotonic()
         summary.update(join_attempt(args.case, parse(args.bus)["_port"]))
         summary.update(injected=1, window=[t, t])
