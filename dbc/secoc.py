@@ -25,8 +25,6 @@ from collections import Counter
 from pathlib import Path
 
 import can
-from cryptography.hazmat.primitives.ciphers import algorithms
-from cryptography.hazmat.primitives.cmac import CMAC
 
 from dbc import e2e
 from dbc.codec import ContractError, load_contract
@@ -128,12 +126,15 @@ def freshness_window(contract=None) -> int:
 
 class _Mac:
     def __init__(self, key: bytes):
+        from cryptography.hazmat.primitives.ciphers import algorithms  # only with the profile on: off costs no import
+        from cryptography.hazmat.primitives.cmac import CMAC
         if len(key) != KEY_BYTES:
             raise KeyFileError(f"a key has {KEY_BYTES} bytes, not {len(key)}")
         self._algorithm = algorithms.AES(key)
+        self._cmac = CMAC
 
     def truncated(self, data_id: int, freshness: int, payloads) -> int:
-        c = CMAC(self._algorithm)
+        c = self._cmac(self._algorithm)
         c.update(data_id.to_bytes(2, "little") + freshness.to_bytes(8, "big") + b"".join(bytes(p) for p in payloads))
         return int.from_bytes(c.finalize()[:MAC_BITS // 8], "big")
 
