@@ -9,6 +9,9 @@ def add_subparser(sub):
                    help="the ECU's summary JSON (ecu run --summary): adds its per-minute RSS, CPU time, queue depths")
     p.add_argument("--warmup", type=float, default=0.0, metavar="S",
                    help="leave the first S seconds out of the ECU timing statistics")
+    p.add_argument("--key-file", default=None, metavar="FILE",
+                   help="verify the SecOC authenticators with this key: authentication failures and the authenticated "
+                        "stream's integrity in 'auth' (default $HIL_SECOC_KEY_FILE)")
     p.set_defaults(func=_run)
 
 
