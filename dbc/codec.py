@@ -17,7 +17,7 @@ from pathlib import Path
 import can
 import cantools
 
-from dbc import DBC_PATH, e2e
+from dbc import DBC_PATH, e2e, integrity
 from dbc.limits import RX_COUNTER_FAIL_LIMIT, RX_TIMEOUT_CYCLE_MULTIPLE
 
 COUNTER_SIGNAL = "alive_counter"
@@ -28,8 +28,12 @@ COUNTER_MAX_DELTA = 3
 # ... unless the message was away longer than the counter window (this many of its periods):
 # then any number of frames may be lost, the counter says nothing, the first good frame resynchronises
 COUNTER_WINDOW_PERIODS = COUNTER_MAX_DELTA + 0.5
-# Rejection kinds, in the order the checks run.
-REJECT_KINDS = ("unknown_id", "dlc", "crc", "counter_repeated", "counter_jump", "range")
+# an identical copy of the frame accepted last, within this many periods of it, is a duplicate (counted,
+# not used, not a rejection: the ECU sends each command twice, dbc.messages.COMMAND_COPIES); later it is
+# a repeated counter (a frozen sender)
+DUPLICATE_WITHIN_PERIODS = 0.5
+# Rejection kinds, in the order the checks run (conflict: dbc.integrity).
+REJECT_KINDS = ("unknown_id", "dlc", "crc", "conflict", "counter_repeated", "counter_jump", "range")
 
 
 class ContractError(Exception):
@@ -138,6 +142,9 @@ class _RxState:
     rx_time_s: float | None = None
     counter_fail: int = 0
     frames_ok: int = 0
+    recent: dict = field(default_factory=dict)    # counter -> (bytes, position, time) of the frames accepted lately
+    position: int = 0                             # the followed stream's counter, unwrapped
+    newcomer: int | None = None                   # counter of the last frame refused as a jump
 
 
 class Receiver:
@@ -150,6 +157,8 @@ class Receiver:
         self.rejected = Counter({kind: 0 for kind in REJECT_KINDS})
         self.lost_frames = 0
         self.resyncs = 0             # counters taken afresh after a gap longer than the window
+        self.duplicates = 0          # identical copies of the frame accepted last (redundant transmission), not used
+        self.conflicts = integrity.ConflictLog()
         self._state = {name: _RxState() for name in self.accept}
 
     @property
@@ -168,27 +177,47 @@ class Receiver:
             return None
         state = self._state[spec.name]
         counter = None
+        advance = 0
         now = self.clock() if now is None else now
         if spec.data_id is not None:
             if not e2e.check(spec.data_id, data):
                 self.rejected["crc"] += 1
                 return None
             counter = data[6] >> 4
-            if (state.counter is not None and spec.cycle_time_s is not None and state.rx_time_s is not None
-                    and now - state.rx_time_s > COUNTER_WINDOW_PERIODS * spec.cycle_time_s):
-                self.resyncs += 1          # a gap longer than the window: take this frame as the new start
+            period = spec.cycle_time_s
+            window = integrity.CONFLICT_WINDOW_PERIODS * period if period else 0.0
+            if integrity.payload_conflict(state.recent.get(counter), data, state.position, now, window):
+                self.rejected["conflict"] += 1          # same counter, other bytes: a second sender
+                self.conflicts.note(spec.name, "payload", now)
+                return None
+            if (state.counter is not None and period is not None and state.rx_time_s is not None
+                    and now - state.rx_time_s > COUNTER_WINDOW_PERIODS * period):
+                self.resyncs += 1          # the followed stream was silent longer than the window: take this frame
+                state.recent.clear()
+                state.newcomer = None
             elif state.counter is not None:
                 delta = e2e.counter_delta(state.counter, counter)
                 if delta == 0:
+                    first = state.recent.get(counter)
+                    if first is not None and bytes(data) == first[0] and now - first[2] <= DUPLICATE_WITHIN_PERIODS * (period or 0.0):
+                        self.duplicates += 1                 # an identical copy: not a fault, not used
+                        return None
                     self.rejected["counter_repeated"] += 1
                     state.counter_fail = min(state.counter_fail + 1, RX_COUNTER_FAIL_LIMIT)
                     return None
                 if delta > COUNTER_MAX_DELTA:
-                    self.rejected["counter_jump"] += 1
+                    # never switch to the newcomer while the followed stream is alive: a jump is refused;
+                    # a jump that follows the previous refused one is a second consistent stream
+                    follows = state.newcomer is not None and 0 < e2e.counter_delta(state.newcomer, counter) <= COUNTER_MAX_DELTA
+                    state.newcomer = counter
+                    if follows:
+                        self.rejected["conflict"] += 1
+                        self.conflicts.note(spec.name, "divergence", now)
+                    else:
+                        self.rejected["counter_jump"] += 1
                     state.counter_fail = min(state.counter_fail + 1, RX_COUNTER_FAIL_LIMIT)
-                    state.counter = counter     # resynchronise: the next frame must follow this one
                     return None
-                self.lost_frames += delta - 1
+                advance = delta
         values = spec.db_message.decode(data, decode_choices=False)
         for signal in spec.db_message.signals:
             value = values[signal.name]
@@ -196,11 +225,19 @@ class Receiver:
                 self.rejected["range"] += 1
                 return None
         state.counter = counter
+        self.lost_frames += max(advance - 1, 0)
+        state.position += advance
+        if counter is not None:
+            state.recent[counter] = (bytes(data), state.position, now)
         state.counter_fail = max(state.counter_fail - 1, 0)
         state.values = values
         state.rx_time_s = now
         state.frames_ok += 1
         return spec.name, values, counter
+
+    def conflict(self, now: float, names=None):
+        """(duration_s, cause) of a conflict still active on `names` (dbc.integrity.ConflictLog), or None."""
+        return self.conflicts.active(now, names)
 
     def latest(self, name: str):
         state = self._state[name]
@@ -224,5 +261,5 @@ class Receiver:
 
     def stats(self) -> dict:
         return {"rejected": dict(self.rejected), "rejected_total": self.rejected_total, "lost_frames": self.lost_frames,
-                "resyncs": self.resyncs,
+                "resyncs": self.resyncs, "duplicates": self.duplicates, "conflicts": self.conflicts.stats(),
                 "accepted": {name: state.frames_ok for name, state in self._state.items()}}

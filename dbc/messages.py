@@ -105,6 +105,19 @@ def command_frames(packer: Packer, command: Command):
     return [packer.pack("ECU_BRAKE_CMD", brake, counter=counter), packer.pack("ECU_STEER_CMD", steer, counter=counter)]
 
 
+# Each command goes out this many times back to back (brake copies, then steer copies; identical bytes):
+# a copy the receiver already has is a duplicate (dbc.codec), a lost frame costs nothing. With 10 %
+# independent frame loss a cycle's steer frame is then lost with 1 %, not 10 %, and the gate's timeout
+# (3 cycles without a command) is not reached by chance (docs/can-contract.md §3.3). +1.6 % bus load.
+COMMAND_COPIES = 2
+
+
+def transmitted_command_frames(packer: Packer, command: Command):
+    """What the ECU sends for a command: COMMAND_COPIES of each frame, the steer frames last."""
+    brake, steer = command_frames(packer, command)
+    return [brake] * COMMAND_COPIES + [steer] * COMMAND_COPIES
+
+
 def command(values: dict) -> Command:
     b, s = values["ECU_BRAKE_CMD"], values["ECU_STEER_CMD"]
     return Command(int(s["ecu_cycle"]), s["road_wheel_angle_cmd"], tuple(b[f"brake_torque_cmd_{w}"] for w in WHEELS))

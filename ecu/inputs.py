@@ -3,13 +3,18 @@ consistent vehicle-state snapshot and scenario kept for the scheduler.
 
 A lost VEH_* frame does not void its sample: dbc.messages.SampleAssembler builds it from
 the freshest frames, predicting the missing group from its previous frame over at most two
-10 ms periods. A receive thread that dies sets `error` (the runtime goes to FAULT)."""
+10 ms periods. A receive thread that dies sets `error` (the runtime goes to FAULT).
+
+Integrity (dbc.integrity): a state sample that does not follow the last one (position, yaw,
+steering) is not used and counted; `conflict(now)` tells the runtime that a second sender is at
+work on the VEH_* stream (the runtime then holds on its plan, and goes to FAULT after
+dbc.integrity.CONFLICT_FAULT_S)."""
 
 import sys
 import threading
 import time
 
-from dbc import messages
+from dbc import integrity, messages
 from dbc.codec import Receiver, load_contract
 
 
@@ -22,6 +27,7 @@ class InputMonitor:
         period_s = load_contract().spec("VEH_TIME").cycle_time_s
         self._states = messages.tolerant_state_assembler(period_s)
         self._scenarios = messages.scenario_assembler()
+        self.plausibility = integrity.PlausibilityFilter()
         self._lock = threading.Lock()
         self._new_state = threading.Condition(self._lock)
         self.state = None            # latest VehicleState
@@ -67,6 +73,8 @@ class InputMonitor:
                     self._new_state.notify_all()     # a lockstep ECU waiting for a sample learns of the end at once
                 continue
             state = self._states.feed(name, values, counter, now)
+            if state is not None and not self.plausibility.check(state, now, self.conflict(now) is not None):
+                continue                     # an implausible jump: counted, not used
             if state is not None:
                 with self._new_state:
                     self.state, self.state_rx_s = state, now
@@ -95,8 +103,12 @@ class InputMonitor:
                 self._new_state.wait(remaining)
             return self.state, self.snapshots, self.scenario
 
+    def conflict(self, now: float):
+        """(duration_s, cause) of a conflict on the state stream still active at `now`, or None."""
+        return self.receiver.conflict(now, messages.STATE_MESSAGES)
+
     def assembly_stats(self) -> dict:
-        return self._states.stats()
+        return {**self._states.stats(), **self.plausibility.stats()}
 
     @property
     def rejected_frames(self) -> int:

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dbc import messages
+from dbc import integrity, messages
 from dbc.codec import Packer
 from dbc.limits import BRAKE_REMEET_GAP_NM, ECU_CYCLE_S, GATE_BRAKE_RELEASE_NMPS
 from dbc.process import RT_PRIORITY_ECU, emit_summary, stop_on_signals
@@ -50,7 +50,8 @@ SEND_SLOT_S = 0.0022             # commands ready earlier leave at tick + 2.2 ms
 PREFETCH_LEAD_S = 0.0045         # the RTI preparation phase this long before the tick (0: off, both phases after it)
 SPECULATE_LEAD_S = 0.002         # the feedback phase ahead on the latest snapshot, kept if still the latest at the tick (0: off)
 RESPECULATE_STOP_S = 0.001       # ... and again on each newer snapshot until this long before the tick (then wait_next's spin)
-STATE_STALE_S = 0.030            # 3 periods of the 10 ms state frames: FAULT by the 2nd cycle after they stop
+STATE_STALE_S = 0.030            # 3 periods of the 10 ms state frames: older ones are not solved on ...
+STATE_HOLD_S = 0.070             # ... but bridged by the last feasible plan up to this age (two cycles), then FAULT
 LATE_START_S = 0.001             # a wake-up later than this after the tick is an overrun
 FAULT_BRAKE_RELEASE_NMPS = GATE_BRAKE_RELEASE_NMPS
 GC_SLACK_S = 0.020               # young-generation collection only with this much slack left in the cycle
@@ -81,6 +82,7 @@ class Counters:
     fault_cycles: int = 0
     stale_input_cycles: int = 0
     init_cycles: int = 0
+    held_cycles: dict = field(default_factory=lambda: {"stale": 0, "conflict": 0})   # FALLBACK without a solve
     consecutive_misses: int = 0
     consecutive_misses_max: int = 0
     max_lateness_s: float = 0.0
@@ -181,7 +183,7 @@ class EcuRuntime:
         return time.monotonic()
 
     def _command_frames(self, k: int, angle: float, brake):
-        return messages.command_frames(self.packer, messages.Command(k, angle, tuple(float(b) for b in brake)))
+        return messages.transmitted_command_frames(self.packer, messages.Command(k, angle, tuple(float(b) for b in brake)))
 
     def _deliver(self, job: int, angle: float, brake) -> float | None:
         """Worker thread, the moment a feasible command is ready: its frames go to the bus at the
@@ -212,6 +214,22 @@ class EcuRuntime:
         if getattr(self.bus, "down", False):
             return f"bus down ({self.bus.cause})"
         return self.inputs.error
+
+    def _degraded(self, fresh: bool, input_age: float, bus_fault) -> tuple:
+        """(hold, fault cause): run this cycle on the last feasible plan without a solve, as a deadline
+        miss does. 'conflict': a second sender on the state stream (dbc.integrity), up to
+        CONFLICT_FAULT_S, then FAULT with the cause; 'stale': inputs older than the stale limit but not
+        than STATE_HOLD_S (a few lost frames, issue #11)."""
+        if not self.had_valid_inputs or bus_fault or self.plan is None:
+            return None, None
+        conflict = self.inputs.conflict(self.inputs.clock())
+        if conflict is not None:
+            if conflict[0] > integrity.CONFLICT_FAULT_S * self.time_dilation:
+                return None, f"{conflict[1]} for more than {integrity.CONFLICT_FAULT_S:.2f} s"
+            return "conflict", None
+        if not fresh and not self.lockstep and not self.need_reset and input_age <= STATE_HOLD_S * self.time_dilation:
+            return "stale", None
+        return None, None
 
     def _plant_ended(self) -> bool:
         """The plant has announced the end of its scenario (PLANT_STATUS ENDED): a clean end."""
@@ -294,10 +312,18 @@ class EcuRuntime:
             fresh = False
             if bus_fault != self.fault_cause and self.had_valid_inputs:
                 self.fault_cause = bus_fault
+        hold, cause = self._degraded(fresh, input_age, bus_fault)
+        if cause:
+            fresh, self.fault_cause = False, cause
         outcome = None
         solver_status = STATUS["NOT_RUN"]
         command = None
-        if not fresh:
+        if hold:
+            c.held_cycles[hold] += 1
+            c.fallback_cycles += 1
+            self._set_mode(MODE["FALLBACK"], k)
+            command = self._fallback_command(k)
+        elif not fresh:
             if self.had_valid_inputs:
                 c.stale_input_cycles += 1
                 c.fault_cycles += 1
@@ -477,6 +503,7 @@ class EcuRuntime:
             "skipped_slots": c.skipped_slots, "max_lateness_ms": round(c.max_lateness_s * 1e3, 4),
             "consecutive_misses_max": c.consecutive_misses_max, "solver_failures": c.solver_failures,
             "fallback_cycles": c.fallback_cycles, "fault_cycles": c.fault_cycles, "init_cycles": c.init_cycles,
+            "held_cycles": dict(c.held_cycles),
             "stale_input_cycles": c.stale_input_cycles, "rejected_frames": self.inputs.rejected_frames,
             "rx": self.inputs.receiver.stats(), "snapshots": self.inputs.snapshots,
             "samples": self.inputs.assembly_stats(), "remeet_cycles": self.remeets,

@@ -15,6 +15,11 @@ make the gate follow that stream, so one stray frame cannot lock the ECU out. Af
 release, commands may ramp from the brake torques the plant actually applied lately
 (`note_applied`) plus dbc.limits.BRAKE_REMEET_GAP_NM: an ECU that sees VEH_BRAKE that far below
 what it sent starts its own rate limits from VEH_BRAKE, one that does not is within the gap.
+
+Under a conflict (the receiver saw a second sender on the command frames, dbc.integrity) the gate
+keeps following the stream it trusted: only a command that continues its last applied cycle
+(1 to GATE_COMMAND_TIMEOUT_CYCLES ahead) is applied; a forward jump and the resync rule above are
+suspended (a forged stream that runs ahead must not win), the rest is refused as `conflict`.
 """
 
 from collections import Counter, deque
@@ -33,7 +38,7 @@ from dbc.limits import (
 )
 from dbc.messages import Command
 
-GATE_REJECT_KINDS = ("angle_limit", "angle_rate", "brake_limit", "brake_rate", "stale", "out_of_order")
+GATE_REJECT_KINDS = ("angle_limit", "angle_rate", "brake_limit", "brake_rate", "stale", "out_of_order", "conflict")
 GATE_RESYNC_REJECTIONS = 3       # consecutive out-of-order frames of one consistent stream before following it
 GATE_APPLIED_KEEP = 8            # published brake samples kept (80 ms at 10 ms): the span of an ECU's VEH_BRAKE view
 GATE_BRAKE_OFFSET_NM = 5.0       # quantisation allowance on the brake rate check
@@ -79,13 +84,18 @@ class SafetyGate:
             return True
         return False
 
-    def offer(self, command: Command, now_s: float, received_at_s: float | None = None) -> bool:
+    def offer(self, command: Command, now_s: float, received_at_s: float | None = None, conflict: bool = False) -> bool:
         """Apply `command` if it passes every check. `now_s` and `received_at_s` are on the
-        plant's clock (wall clock in real time, simulation time in lockstep)."""
+        plant's clock (wall clock in real time, simulation time in lockstep). `conflict`: a second
+        sender is at work on the command frames (only the trusted stream's next cycles pass)."""
         timeout_s = GATE_COMMAND_TIMEOUT_CYCLES * ECU_CYCLE_S
         rx_s = now_s if received_at_s is None else received_at_s
         if now_s - rx_s > timeout_s:
             self.rejected["stale"] += 1
+            return False
+        if conflict and self._last_cycle is not None and not (
+                0 < (command.ecu_cycle - self._last_cycle) % CYCLE_MODULO <= GATE_COMMAND_TIMEOUT_CYCLES):
+            self.rejected["conflict"] += 1
             return False
         if not self._ordered(command.ecu_cycle):
             self.rejected["out_of_order"] += 1

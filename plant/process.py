@@ -149,7 +149,8 @@ class PlantProcess:
 
     # --- simulation side ------------------------------------------------------------------------
     def _offer(self, command, now_s, received_at_s, received_monotonic):
-        if self.gate.offer(command, now_s, received_at_s) and len(self.accept_log) < ACCEPT_LOG:
+        conflict = self.receiver.conflict(received_monotonic, messages.COMMAND_MESSAGES) is not None   # dbc.integrity
+        if self.gate.offer(command, now_s, received_at_s, conflict) and len(self.accept_log) < ACCEPT_LOG:
             cycle = command.ecu_cycle % 65536
             self.accept_log.append([round(received_monotonic, 6), cycle, self._modes.get(cycle)])
 

@@ -28,6 +28,7 @@ from tools import kpi
 from tools.analysis.control import CONTROL_KEYS, constraint_checks, control, friction_use
 from tools.analysis.decoding import DecodedTrace, bus_to_sim, decode, state_arrays
 from tools.analysis.definitions import DEFINITIONS
+from tools.analysis.integrity import integrity
 from tools.analysis.reading import GARBLED, READER_ERROR, AnalyzeError, load_truth, read_trace
 from tools.analysis.text import format_summary
 from tools.analysis.timing import ecu_timing, message_timing
@@ -91,7 +92,7 @@ def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s
         "accepted_frames": int(sum(decoded.receiver["accepted"].values())),
         "unknown_id_frames": len(decoded.unknown_times),
         "bus_load_pct": 100.0 * decoded.frame_bits / duration / BITRATE if duration > 0 else None,
-        "state_samples": 0 if st is None else int(st["t"].size),
+        "state_samples": 0 if st is None else int(st["t"].size), "duplicate_frames": int(decoded.receiver["duplicates"]),
         "scenario": asdict(info) if info else None,
         "cycles": timing["cycles"], "tail_cycles": timing["tail_cycles"], "tail_fault_cycles": timing["tail_fault_cycles"],
         "deadline_misses": timing["deadline_misses"], "fallback_cycles": timing["fallback_cycles"],
@@ -107,6 +108,10 @@ def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s
         "control": None, "friction": None,
         "definitions": DEFINITIONS, "notes": notes, "plots": [],
     }
+    trust = integrity(decoded)
+    result.update(integrity=trust["integrity"], kpis_trusted=trust["kpis_trusted"], integrity_evidence=trust["evidence"])
+    if trust["note"]:
+        notes.insert(0, trust["note"])
     for key in CONTROL_KEYS:
         result[key] = None
     ctrl = None

@@ -62,17 +62,19 @@ def test_bad_crc_is_rejected_and_values_are_kept_from_good_frames():
     assert rx.latest("ECU_STEER_CMD")["ecu_cycle"] == 1
 
 
-def test_repeated_counter_is_stale_and_jump_resynchronises():
+def test_repeated_counter_is_stale_and_a_jump_does_not_switch_streams():
     rx = Receiver(CONTRACT)
     frames = _frames(12)
     assert rx.feed(frames[0], now=0)
-    assert rx.feed(frames[0], now=0) is None                    # same counter again: a frozen sender
+    assert rx.feed(frames[0], now=0) is None                    # an immediate identical copy: a duplicate
+    assert rx.duplicates == 1 and rx.rejected_total == 0
+    assert rx.feed(frames[0], now=0.035) is None                # the same frame a period later: a frozen sender
     assert rx.rejected["counter_repeated"] == 1
-    assert rx.feed(frames[2], now=0)                           # one lost frame is tolerated
+    assert rx.feed(frames[2], now=0.04)                        # one lost frame is tolerated
     assert rx.lost_frames == 1
-    assert rx.feed(frames[9], now=0) is None                   # jump of 7: wrong sequence
+    assert rx.feed(frames[9], now=0.04) is None                # jump of 7: wrong sequence, refused ...
     assert rx.rejected["counter_jump"] == 1
-    assert rx.feed(frames[10], now=0)                          # follows the resynchronised counter
+    assert rx.feed(frames[3], now=0.05)                        # ... and the followed stream goes on (#12: no switch)
 
 
 def test_counter_hysteresis_invalidates_and_recovers():
@@ -80,7 +82,7 @@ def test_counter_hysteresis_invalidates_and_recovers():
     frame = _frames(1)[0]
     rx.feed(frame, now=0.0)
     for _ in range(6):
-        rx.feed(frame, now=0.0)                                # a sender stuck on one counter
+        rx.feed(frame, now=0.02)                               # a sender stuck on one counter (not a prompt copy)
     assert not rx.is_valid("ECU_STEER_CMD", now=0.0)
     for f in _frames(5, start=1):
         rx.feed(f, now=0.0)

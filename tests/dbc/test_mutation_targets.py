@@ -6,7 +6,7 @@ import can
 import pytest
 
 from dbc import e2e, messages
-from dbc.codec import COUNTER_WINDOW_PERIODS, REJECT_KINDS, Packer, Receiver, load_contract
+from dbc.codec import COUNTER_WINDOW_PERIODS, DUPLICATE_WITHIN_PERIODS, REJECT_KINDS, Packer, Receiver, load_contract
 from dbc.limits import (
     BRAKE_TORQUE_MAX_NM,
     BRAKE_TORQUE_RATE_MAX_FRONT_NMPS,
@@ -67,19 +67,23 @@ def test_every_kind_of_bad_frame_is_refused_and_counted_one_by_one():
     for _ in range(2):
         assert rx.feed(can.Message(arbitration_id=STEER.frame_id, data=bad, is_extended_id=False), now=0.0) is None
     assert rx.rejected["crc"] == 2
-    assert rx.feed(good, now=0.0) is not None and rx.feed(good, now=0.0) is None and rx.feed(good, now=0.0) is None
+    assert rx.feed(good, now=0.0) is not None and rx.feed(good, now=0.0) is None            # a prompt copy: duplicate
+    assert rx.duplicates == 1 and rx.rejected["counter_repeated"] == 0
+    edge = DUPLICATE_WITHIN_PERIODS * STEER.cycle_time_s
+    assert rx.feed(good, now=edge) is None and rx.duplicates == 2                           # the edge: still a copy
+    assert rx.feed(good, now=edge + 1e-6) is None and rx.feed(good, now=0.02) is None       # later: a frozen sender
     assert rx.rejected["counter_repeated"] == 2
-    assert rx.feed(_steer(6), now=0.0) is None and rx.feed(_steer(11), now=0.0) is None     # jumps of 5
-    assert rx.rejected["counter_jump"] == 2
-    assert rx.feed(_steer(13), now=0.0) is not None and rx.feed(_steer(15), now=0.0) is not None   # 1 lost each
+    assert rx.feed(_steer(6), now=0.0) is None and rx.feed(_steer(12), now=0.0) is None     # jumps of 5 and 11
+    assert rx.rejected["counter_jump"] == 2 and rx.rejected["conflict"] == 0              # 12 does not follow 6
+    assert rx.feed(_steer(3), now=0.0) is not None and rx.feed(_steer(5), now=0.0) is not None   # 1 lost each
     assert rx.lost_frames == 2
     for _ in range(2):
-        assert rx.feed(_raw_steer(0.3 + 2e-5, counter=0), now=0.0) is None                  # 2 LSB above the range
+        assert rx.feed(_raw_steer(0.3 + 2e-5, counter=6), now=0.0) is None                  # 2 LSB above the range
     assert rx.rejected["range"] == 2
-    assert rx.feed(_raw_steer(-0.3 - 2e-5, counter=0), now=0.0) is None                     # 2 LSB below it
+    assert rx.feed(_raw_steer(-0.3 - 2e-5, counter=6), now=0.0) is None                     # 2 LSB below it
     rx.rejected["range"] -= 1
     assert rx.stats() == {"rejected": dict(rx.rejected), "rejected_total": 14, "lost_frames": 2, "resyncs": 0,
-                          "accepted": {"ECU_STEER_CMD": 3}}
+                          "duplicates": 2, "conflicts": {}, "accepted": {"ECU_STEER_CMD": 3}}
 
 
 def test_range_edges_are_inside_and_the_clock_is_used_when_no_time_is_given():
@@ -106,18 +110,18 @@ def test_counter_window_edge_and_the_counter_fail_hysteresis():
     rx.feed(_steer(0), now=0.0)
     assert rx.feed(_steer(3), now=0.0) is not None                    # delta 3 is the largest accepted
     for _ in range(RX_COUNTER_FAIL_LIMIT - 1):
-        rx.feed(_steer(3), now=0.0)
+        rx.feed(_steer(3), now=0.02)                                  # repeats (later than a prompt copy)
     assert rx.is_valid("ECU_STEER_CMD", now=0.0)                      # 4 repeats: still valid
-    rx.feed(_steer(3), now=0.0)
+    rx.feed(_steer(3), now=0.02)
     assert not rx.is_valid("ECU_STEER_CMD", now=0.0)                  # the 5th: invalid
     rx.feed(_steer(4), now=0.0)
     assert rx.is_valid("ECU_STEER_CMD", now=0.0)                      # one good frame: 4 again
-    rx.feed(_steer(4), now=0.0)
+    rx.feed(_steer(4), now=0.02)
     assert not rx.is_valid("ECU_STEER_CMD", now=0.0)
     for k in range(5, 15):
         rx.feed(_steer(k), now=0.0)                                   # back to 0
     for _ in range(RX_COUNTER_FAIL_LIMIT - 1):
-        rx.feed(_steer(14), now=0.0)
+        rx.feed(_steer(14), now=0.02)
     assert rx.is_valid("ECU_STEER_CMD", now=0.0)
     rx = Receiver(accept=("ECU_STEER_CMD",))
     k = 0

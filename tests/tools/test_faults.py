@@ -107,7 +107,8 @@ def test_delay_dup_reorder_and_bit_flips_do_what_they_say():
     out = _run(gw, _veh_frames(10))
     assert len(out) == 70 and gw.counts["dup"]["VEH_POSE"] == 10
     rx = Receiver()
-    assert sum(rx.feed(f, now=t) is None for t, f in out) == 10 and rx.rejected["counter_repeated"] == 10
+    assert sum(rx.feed(f, now=t) is None for t, f in out) == 10 and rx.duplicates == 10   # copies: duplicates, not faults
+    assert rx.rejected_total == 0
     gw, _, _ = _gateway("reorder=VEH_TIME:1.0")
     out = _run(gw, _veh_frames(3))
     names = [Packer().contract.by_id[f.arbitration_id].name for _, f in out]

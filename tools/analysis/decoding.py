@@ -8,7 +8,8 @@ import numpy as np
 
 from dbc.codec import Receiver
 from dbc.contract import ScenarioInfo, VehicleState
-from dbc.messages import Command, command_assembler, scenario_assembler, state_assembler
+from dbc.integrity import PlausibilityFilter
+from dbc.messages import STATE_MESSAGES, Command, command_assembler, scenario_assembler, state_assembler
 from tools.dbc_report import frame_bits_worst_case
 
 
@@ -17,6 +18,7 @@ class DecodedTrace:
     """What the trace holds, on bus time relative to its first frame (t0, an absolute timestamp)."""
     t0: float = 0.0
     frame_times: dict[str, list[float]] = field(default_factory=dict)   # per DBC message, every frame on the wire
+    accepted_times: dict[str, list[float]] = field(default_factory=dict)  # ... only those that passed the checks
     unknown_times: list[float] = field(default_factory=list)            # frames of no DBC message
     frame_bits: float = 0.0                                             # worst-case stuffed bits of all frames
     t_first: float | None = None
@@ -29,6 +31,9 @@ class DecodedTrace:
     timing: list[tuple[float, dict]] = field(default_factory=list)             # ECU_TIMING values
     ecu_ref: list[tuple[float, dict]] = field(default_factory=list)            # ECU_REF values
     receiver: dict = field(default_factory=dict)                               # Receiver.stats()
+    conflict_longest_s: float = 0.0                                            # longest conflict episode
+    conflict_episodes: int = 0
+    plausibility: dict = field(default_factory=dict)                           # PlausibilityFilter.stats()
 
     @property
     def duration_s(self) -> float:
@@ -45,6 +50,7 @@ def decode(frames, contract) -> DecodedTrace:
     t0 = t0 or 0.0
     receiver = Receiver(contract, clock=lambda: 0.0)
     states, scenarios, commands = state_assembler(), scenario_assembler(), command_assembler()
+    plausibility = PlausibilityFilter()          # as the ECU does: an implausible state sample is not used
     out = DecodedTrace(t0=t0)
     by_id = contract.by_id
     for msg in frames:
@@ -62,8 +68,9 @@ def decode(frames, contract) -> DecodedTrace:
         if accepted is None:
             continue
         name, values, counter = accepted
+        out.accepted_times.setdefault(name, []).append(t)
         sample = states.feed(name, values, counter)
-        if sample is not None:
+        if sample is not None and plausibility.check(sample, t, receiver.conflict(t, STATE_MESSAGES) is not None):
             out.states.append((t, sample))
         info = scenarios.feed(name, values, counter)
         if info is not None:
@@ -80,6 +87,8 @@ def decode(frames, contract) -> DecodedTrace:
         elif name == "ECU_REF":
             out.ecu_ref.append((t, values))
     out.receiver = receiver.stats()
+    out.conflict_longest_s, out.conflict_episodes = receiver.conflicts.longest_s, receiver.conflicts.episodes
+    out.plausibility = plausibility.stats()
     return out
 
 

@@ -18,12 +18,17 @@ DEFINITIONS = {
                          "(tools.kpi.wheel_lock; omega from VEH_WHEEL, r 0.31 m); control.wheel_lock has the times",
     "ay_max_mps2": "max |a_y| of VEH_STEER_ACC over the whole trace",
     "beta": "beta = atan(vy / vx); beta rate by central differences on simulation time",
-    "period_ms_*": "ECU_STEER_CMD to ECU_STEER_CMD on frame timestamps after the warm-up; p99_dev = p99 |period - 35 ms|",
+    "period_ms_*": "accepted ECU_STEER_CMD to accepted ECU_STEER_CMD (frames that passed the receive checks; "
+                   "duplicate copies and rejected frames left out) on frame timestamps after the warm-up; "
+                   "p99_dev = p99 |period - 35 ms|",
+    "integrity": "ok | suspect | failed (tools/analysis/integrity.py): conflicts (same id and counter, other bytes), "
+                 "counter divergence (a second consistent stream) and implausible state jumps (dbc.integrity); "
+                 "not ok: kpis_trusted false, the KPIs cannot be trusted",
     "latency_ms_*": "command (ECU_STEER_CMD completing a command pair) minus the latest complete state sample before it",
     "deadline_misses/fallback_cycles": "sum of the increments of the ECU_COUNTERS counters over the trace "
                                        "(= last - first while they do not saturate)",
     "tail_cycles/tail_fault_cycles": "ECU cycles (and FAULT cycles among them) more than one cycle after the plant's last "
                                      "state sample: counted apart, left out of every timing statistic and count",
-    "jitter_ms_p99": "per message, p99 |period - DBC cycle time|",
+    "jitter_ms_p99": "per message, p99 |period - DBC cycle time| of the accepted frames (count; wire_count: all on the wire)",
     "bus_load_pct": "frames x worst-case stuffed bits (tools.dbc_report.frame_bits_worst_case) / duration / 500 kbit/s",
 }

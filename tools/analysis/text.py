@@ -16,6 +16,8 @@ def format_summary(r: dict) -> str:
              f"bus load {fmt(r['bus_load_pct'], '.1f', ' %')}",
              f"bad frames {r['bad_frames']}: " + (", ".join(f"{k} {v}" for k, v in r["bad_frame_kinds"].items() if v)
                                                     or "none") + f"; lost (counter gaps) {r['lost_frames']}"]
+    if r.get("integrity") and r["integrity"] != "ok":
+        lines.insert(0, f"INTEGRITY {r['integrity'].upper()}: the KPIs below cannot be trusted ({r['notes'][0] if r['notes'] else ''})")
     sc = r["scenario"]
     if sc:
         lines.append(f"scenario id {sc['scenario_id']} set {sc['set_id']}: v {sc['speed_set_mps'] * 3.6:.0f} km/h, "
@@ -47,7 +49,8 @@ def format_summary(r: dict) -> str:
     if r["scenario"] and r["control"]:
         c = r["control"]
         lines += [f"control (from the trigger at t = {fmt(c.get('t_trigger_s'), '.2f')} s, simulation time):",
-                  f"  DTC {fmt(r['dtc_m'])} m, collision {fmt(r['collision'])}, D_off {fmt(r['d_off_m'])} m, "
+                  f"  DTC {fmt(r['dtc_m'])} m, collision {fmt(r['collision'])}"
+                  f"{'' if r.get('kpis_trusted', True) else ' (NOT TRUSTED: integrity ' + r['integrity'] + ')'}, D_off {fmt(r['d_off_m'])} m, "
                   f"wheel locks {fmt(r.get('wheel_lock_events'))} {c.get('wheel_lock', {}).get('events', '')}",
                   f"  M_p {fmt(r['overshoot_pct'], '.2f')} %, T_s (2 %) {fmt(r['settling_s'], '.2f')} s, "
                   f"T_r (10-90 %) {fmt(r['rise_s'], '.2f')} s",

@@ -1,6 +1,9 @@
 """Bus and ECU timing of a decoded trace: per-message periods, jitter and load; the command
 rhythm, state-to-command latency, what the ECU reports about itself (solve time, lateness,
-counters, modes). Bus time is the frame timestamps (docs: KPI conventions)."""
+counters, modes). Bus time is the frame timestamps (docs: KPI conventions). Periods, jitter and
+the command rhythm use only the frames that passed the receive checks (a flood of bad frames or a
+second sender does not make the ECU's rhythm look bad, nor a duplicate copy good); the bus load
+counts every frame on the wire."""
 
 from collections import Counter
 
@@ -36,11 +39,12 @@ def message_timing(decoded, contract) -> dict:
     duration = decoded.duration_s
     result = {}
     for spec in sorted(contract.specs.values(), key=lambda s: s.frame_id):
-        ts = np.asarray(decoded.frame_times.get(spec.name, []), dtype=float)
+        wire = len(decoded.frame_times.get(spec.name, []))
+        ts = np.asarray(decoded.accepted_times.get(spec.name, []), dtype=float)
         expected = spec.cycle_time_s * 1000.0 if spec.cycle_time_s else None
-        entry = {"id": f"0x{spec.frame_id:03X}", "count": int(ts.size), "expected_ms": expected, "period_ms_mean": None,
-                 "jitter_ms_std": None, "jitter_ms_p99": None, "max_gap_ms": None,
-                 "bus_load_pct": (100.0 * ts.size * frame_bits_worst_case(spec.length) / duration / BITRATE)
+        entry = {"id": f"0x{spec.frame_id:03X}", "count": int(ts.size), "wire_count": wire, "expected_ms": expected,
+                 "period_ms_mean": None, "jitter_ms_std": None, "jitter_ms_p99": None, "max_gap_ms": None,
+                 "bus_load_pct": (100.0 * wire * frame_bits_worst_case(spec.length) / duration / BITRATE)
                  if duration > 0 else None}
         if ts.size >= 2:
             d = np.diff(ts) * 1000.0
@@ -64,7 +68,7 @@ def ecu_timing(decoded, warmup_s: float) -> dict:
     plant's last state sample. What the ECU sent after that (a tail of FAULT cycles once the plant
     has stopped, from an ECU that was not told of the end) is counted apart, never in the statistics:
     its latency and input age only measure how long ago the plant stopped."""
-    steer_t = np.asarray(decoded.frame_times.get("ECU_STEER_CMD", []), dtype=float)
+    steer_t = np.asarray(decoded.accepted_times.get("ECU_STEER_CMD", []), dtype=float)
     t_start = steer_t[0] + warmup_s if steer_t.size else 0.0
     st = np.asarray([t for t, _ in decoded.states], dtype=float)
     t_end = float(st.max()) + TAIL_MARGIN_S if st.size else float("inf")

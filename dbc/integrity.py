@@ -1,0 +1,148 @@
+"""Keyless integrity rules: conflicting streams and implausible state samples (issue #12, item 1).
+
+E2E (counter + CRC) catches faults, not a second sender: anyone on the bus can compute a valid
+frame. Without keys a receiver can still notice that two senders are at work and refuse to follow
+the newcomer. These rules are shared by the live receivers (dbc.codec.Receiver in both processes,
+ecu.inputs, plant.gate) and by `hil analyze` (tools/analysis/integrity.py); docs/can-contract.md §3.2.
+
+Conflict (a counted reject kind of the receiver):
+  - payload: a frame with the counter of a frame accepted less than CONFLICT_WINDOW_PERIODS of its
+    periods ago, but other bytes. One sender never does that (a counter value comes back only
+    after 16 periods); an identical copy is a duplicate, not a conflict.
+  - divergence: a counter jump (beyond the accepted forward window) that follows the previous
+    jumped frame, i.e. a second consistent stream, while the followed one is alive.
+  The receiver never switches to the newcomer while the stream it follows is alive; it does only
+  after that stream has been silent for the counter window (dbc.codec.COUNTER_WINDOW_PERIODS).
+  A conflict lasts until none was seen for CONFLICT_CLEAR_S.
+
+Plausibility: a state sample must agree with the last accepted one (position against speed x
+time, yaw against yaw rate, steering angle against its rate limit), within the tolerances below;
+a jump is rejected and counted.
+"""
+
+import math
+from collections import Counter
+
+from dbc.contract import VehicleState
+from dbc.limits import ROAD_WHEEL_RATE_MAX_RADPS
+
+CONFLICT_WINDOW_PERIODS = 8      # a counter value seen again within half its 16-value cycle: a second sender
+CONFLICT_CLEAR_S = 0.2           # a conflict is over when none was seen for this long
+CONFLICT_FAULT_S = 0.35          # the ECU holds on its plan this long (10 cycles) under a conflict, then FAULT
+
+# plausibility tolerances: sensor noise (plant/params noise_*: 0.02 m, 0.001 rad, 0.0005 rad, 3 sigma),
+# signal quantisation (x 2 mm) and the trapezoidal integration error over the sample gap, with room
+PLAUSIBLE_POSITION_M = 0.10      # |position change - mean velocity x dt| per axis, plus ...
+PLAUSIBLE_POSITION_MPS = 1.0     # ... this x dt (velocity change within the gap)
+PLAUSIBLE_YAW_RAD = 0.01         # |yaw change - mean yaw rate x dt|, plus ...
+PLAUSIBLE_YAW_RADPS = 0.2        # ... this x dt
+PLAUSIBLE_STEER_MARGIN = 1.5     # steering change within rate limit x dt x this, plus ...
+PLAUSIBLE_STEER_RAD = 0.005      # ... this (noise, quantisation)
+PLAUSIBLE_MAX_DT_S = 0.2         # a sample more than this (sim time) after the last one, or before it, is a jump
+PLAUSIBLE_ANCHOR_GAP_S = 0.2     # ... unless the stream was silent this long (receive clock): then it anchors anew
+PLAUSIBLE_REANCHOR_SAMPLES = 5   # this many rejected samples in a row, consistent among themselves, with no
+                                 # conflict active: the state really moved (a new scenario), follow it
+
+
+def payload_conflict(previous, data: bytes, position: int, now: float, window_s: float) -> bool:
+    """`previous` = (bytes, stream position, time) of the frame accepted with this counter, or None;
+    `position` is the followed stream's now (its counter unwrapped). Within the window both in
+    counter steps (a lockstep run goes through 16 values faster than 16 periods) and in time."""
+    return (previous is not None and position - previous[1] < CONFLICT_WINDOW_PERIODS and now - previous[2] <= window_s
+            and bytes(previous[0]) != bytes(data))
+
+
+class ConflictLog:
+    """Conflict events per message: when the current episode began and the last one was seen."""
+
+    def __init__(self, clear_s: float = CONFLICT_CLEAR_S):
+        self.clear_s = clear_s
+        self.counts = Counter()           # (message, kind) -> events
+        self.episodes = 0                 # conflict episodes begun (any message)
+        self.longest_s = 0.0              # the longest episode seen
+        self._episode = {}                # message -> [first, last] time of the current episode
+
+    def note(self, name: str, kind: str, now: float) -> None:
+        self.counts[(name, kind)] += 1
+        ep = self._episode.get(name)
+        if ep is None or now - ep[1] > self.clear_s:
+            self._episode[name] = [now, now]
+            self.episodes += 1
+        else:
+            ep[1] = now
+            self.longest_s = max(self.longest_s, now - ep[0])
+
+    def active(self, now: float, names=None):
+        """(duration_s, cause) of the longest conflict episode still active among `names`, or None."""
+        best = None
+        for name, (first, last) in list(self._episode.items()):
+            if (names is None or name in names) and now - last <= self.clear_s:
+                if best is None or now - first > best[0]:
+                    best = (now - first, f"conflicting {name} stream (two senders)")
+        return best
+
+    def stats(self) -> dict:
+        """{message: {payload|divergence: events}}; empty when there was no conflict."""
+        out = {}
+        for (name, kind), n in sorted(self.counts.items()):
+            out.setdefault(name, {})[kind] = n
+        return out
+
+
+def implausibility(prev: VehicleState, new: VehicleState) -> str | None:
+    """Why `new` cannot follow `prev` (one reason), or None when it can."""
+    dt = new.sim_time_s - prev.sim_time_s
+    if not (dt >= 0.0 and dt <= PLAUSIBLE_MAX_DT_S):
+        return "time"
+    c0, s0, c1, s1 = math.cos(prev.yaw_rad), math.sin(prev.yaw_rad), math.cos(new.yaw_rad), math.sin(new.yaw_rad)
+    vx_road = 0.5 * ((prev.vx_mps * c0 - prev.vy_mps * s0) + (new.vx_mps * c1 - new.vy_mps * s1))
+    vy_road = 0.5 * ((prev.vx_mps * s0 + prev.vy_mps * c0) + (new.vx_mps * s1 + new.vy_mps * c1))
+    tol = PLAUSIBLE_POSITION_M + PLAUSIBLE_POSITION_MPS * dt
+    if abs(new.x_m - prev.x_m - vx_road * dt) > tol or abs(new.y_m - prev.y_m - vy_road * dt) > tol:
+        return "position"
+    dyaw = math.remainder(new.yaw_rad - prev.yaw_rad, math.tau)
+    if abs(dyaw - 0.5 * (prev.yaw_rate_radps + new.yaw_rate_radps) * dt) > PLAUSIBLE_YAW_RAD + PLAUSIBLE_YAW_RADPS * dt:
+        return "yaw"
+    if abs(new.road_wheel_angle_rad - prev.road_wheel_angle_rad) > (ROAD_WHEEL_RATE_MAX_RADPS * dt * PLAUSIBLE_STEER_MARGIN
+                                                                     + PLAUSIBLE_STEER_RAD):
+        return "steer"
+    return None
+
+
+class PlausibilityFilter:
+    """The last accepted state sample; `check` a new one against it. Counts rejections by reason."""
+
+    def __init__(self):
+        self.last = None                  # (state, receive time) of the last accepted sample
+        self.rejected = Counter()
+        self.reanchors = 0
+        self._candidates = []             # rejected samples in a row that follow each other
+
+    def check(self, state: VehicleState, now: float, conflict: bool = False) -> bool:
+        if self.last is None or now - self.last[1] > PLAUSIBLE_ANCHOR_GAP_S:
+            self._accept(state, now)
+            return True
+        reason = implausibility(self.last[0], state)
+        if reason is None:
+            self._accept(state, now)
+            return True
+        self.rejected[reason] += 1
+        if self._candidates and implausibility(self._candidates[-1], state) is not None:
+            self._candidates = []
+        self._candidates.append(state)
+        if len(self._candidates) >= PLAUSIBLE_REANCHOR_SAMPLES and not conflict:
+            self.reanchors += 1
+            self._accept(state, now)
+            return True
+        return False
+
+    def _accept(self, state, now):
+        self.last = (state, now)
+        self._candidates = []
+
+    @property
+    def rejected_total(self) -> int:
+        return sum(self.rejected.values())
+
+    def stats(self) -> dict:
+        return {"implausible": self.rejected_total, "by_reason": dict(self.rejected), "reanchors": self.reanchors}
