@@ -17,9 +17,12 @@ release, commands may ramp from the brake torques the plant actually applied lat
 what it sent starts its own rate limits from VEH_BRAKE, one that does not is within the gap.
 
 Under a conflict (the receiver saw a second sender on the command frames, dbc.integrity) the gate
-keeps following the stream it trusted: only a command that continues its last applied cycle
-(1 to GATE_COMMAND_TIMEOUT_CYCLES ahead) is applied; a forward jump and the resync rule above are
-suspended (a forged stream that runs ahead must not win), the rest is refused as `conflict`.
+keeps following the stream it trusted: only a command that continues the trusted chain of cycles
+(1 to GATE_COMMAND_TIMEOUT_CYCLES ahead of its last cycle) is applied; a forward jump and the resync
+rule above are suspended (a forged stream that runs ahead must not win), the rest is refused as
+`conflict`. A chain begun by a forward jump or a resync becomes the trusted one only after
+GATE_TRUST_COMMANDS commands that follow each other with no conflict: a replay that got in first,
+just before the conflict showed, is not trusted (the gate then times out and releases instead).
 """
 
 from collections import Counter, deque
@@ -43,6 +46,12 @@ GATE_RESYNC_REJECTIONS = 3       # consecutive out-of-order frames of one consis
 GATE_APPLIED_KEEP = 8            # published brake samples kept (80 ms at 10 ms): the span of an ECU's VEH_BRAKE view
 GATE_BRAKE_OFFSET_NM = 5.0       # quantisation allowance on the brake rate check
 CYCLE_MODULO = 65536             # ecu_cycle signal
+GATE_TRUST_COMMANDS = 10         # a chain after a jump is trusted after this many consecutive commands (350 ms), no conflict
+
+
+def _follows(previous: int, cycle: int) -> bool:
+    """`cycle` continues a stream whose last cycle was `previous` (up to the timeout's worth of losses)."""
+    return 0 < (cycle - previous) % CYCLE_MODULO <= GATE_COMMAND_TIMEOUT_CYCLES
 
 
 class SafetyGate:
@@ -63,6 +72,8 @@ class SafetyGate:
         self._last_rx_s = None       # reception time of the last accepted command
         self._stream = None          # (last cycle, count) of the run of out-of-order frames
         self._applied = deque(maxlen=GATE_APPLIED_KEEP)
+        self._trusted = None         # last cycle of the trusted chain
+        self._chain = 0              # consecutive commands of the current chain since a jump (no conflict)
 
     def note_applied(self, brake_nm) -> None:
         """The brake torques the plant applies (and publishes in VEH_BRAKE) now."""
@@ -93,10 +104,11 @@ class SafetyGate:
         if now_s - rx_s > timeout_s:
             self.rejected["stale"] += 1
             return False
-        if conflict and self._last_cycle is not None and not (
-                0 < (command.ecu_cycle - self._last_cycle) % CYCLE_MODULO <= GATE_COMMAND_TIMEOUT_CYCLES):
-            self.rejected["conflict"] += 1
-            return False
+        if conflict:
+            self._chain = 0
+            if self._trusted is not None and not _follows(self._trusted, command.ecu_cycle):
+                self.rejected["conflict"] += 1
+                return False
         if not self._ordered(command.ecu_cycle):
             self.rejected["out_of_order"] += 1
             return False
@@ -125,6 +137,14 @@ class SafetyGate:
             return False
         self.angle_rad = command.road_wheel_angle_cmd_rad
         self.brake_nm = list(command.brake_torque_cmd_nm)
+        if self._trusted is None or _follows(self._trusted, command.ecu_cycle):
+            self._trusted, self._chain = command.ecu_cycle, 0
+        elif self._last_cycle is not None and _follows(self._last_cycle, command.ecu_cycle):
+            self._chain += 1                               # a chain after a jump: trusted once it has lasted
+            if self._chain >= GATE_TRUST_COMMANDS:
+                self._trusted, self._chain = command.ecu_cycle, 0
+        else:
+            self._chain = 0
         self._last_cycle = command.ecu_cycle
         self._last_valid_time_s = now_s
         self._last_rx_s = rx_s
