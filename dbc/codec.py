@@ -190,11 +190,20 @@ class Receiver:
                 self.rejected["conflict"] += 1          # same counter, other bytes: a second sender
                 self.conflicts.note(spec.name, "payload", now)
                 return None
+            gap = now - state.rx_time_s if state.rx_time_s is not None else 0.0
             if (state.counter is not None and period is not None and state.rx_time_s is not None
-                    and now - state.rx_time_s > COUNTER_WINDOW_PERIODS * period):
-                self.resyncs += 1          # the followed stream was silent longer than the window: take this frame
-                state.recent.clear()
-                state.newcomer = None
+                    and gap > COUNTER_WINDOW_PERIODS * period):
+                # the followed stream was silent longer than the window: take the first frame whose counter
+                # a periodic sender could have reached in the gap (not one running ahead of it, as a replay
+                # or a forged stream does); after twice the window, any frame
+                if 0 < e2e.counter_delta(state.counter, counter) <= round(gap / period) + 1 or gap > 2 * COUNTER_WINDOW_PERIODS * period:
+                    self.resyncs += 1
+                    state.recent.clear()
+                    state.newcomer = None
+                else:
+                    state.newcomer = counter
+                    self.rejected["counter_jump"] += 1
+                    return None
             elif state.counter is not None:
                 delta = e2e.counter_delta(state.counter, counter)
                 if delta == 0:

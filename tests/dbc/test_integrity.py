@@ -59,13 +59,28 @@ def test_a_forged_stream_running_ahead_never_wins_while_the_followed_one_is_aliv
     assert rx.stats()["conflicts"]["VEH_DYN"] == {"divergence": 39}
 
 
-def test_the_newcomer_is_followed_only_after_the_followed_stream_fell_silent_for_the_counter_window():
+def test_the_newcomer_is_followed_only_after_the_followed_stream_fell_silent_for_twice_the_counter_window():
     rx, p = Receiver(), Packer()
+    window = COUNTER_WINDOW_PERIODS * PERIOD
     assert rx.feed(_dyn(p, 0, 25.0), now=0.0)
     assert rx.feed(_dyn(p, 6, 5.0), now=0.005) is None and rx.feed(_dyn(p, 7, 5.0), now=0.015) is None
-    assert rx.feed(_dyn(p, 8, 5.0), now=COUNTER_WINDOW_PERIODS * PERIOD) is None      # not yet: the window's edge
-    assert rx.feed(_dyn(p, 9, 5.0), now=COUNTER_WINDOW_PERIODS * PERIOD + 0.001) is not None
+    assert rx.feed(_dyn(p, 8, 5.0), now=window) is None                  # not yet: the window's edge
+    assert rx.feed(_dyn(p, 9, 5.0), now=window + 0.001) is None          # silent, but 9 is ahead of what 36 ms allow
+    assert rx.feed(_dyn(p, 10, 5.0), now=2 * window) is None
+    assert rx.feed(_dyn(p, 11, 5.0), now=2 * window + 0.001) is not None  # twice the window: any frame
     assert rx.resyncs == 1 and rx.latest("VEH_DYN")["vx"] == pytest.approx(5.0)
+
+
+def test_after_a_gap_the_stream_a_periodic_sender_could_have_reached_wins_over_one_running_ahead():
+    """Issue #11's resync after a loss of any length, with issue #12's rule: after a silence of the
+    followed stream, a replay 4 ahead that comes first is refused, the genuine stream is taken."""
+    rx, p = Receiver(), Packer()
+    assert rx.feed(_dyn(p, 0, 25.0), now=0.0)
+    gap = 0.06                                                           # 6 periods lost (a stall)
+    assert rx.feed(_dyn(p, 6 + 4, 5.0), now=gap) is None                 # the replay: 10 > 6 + 1
+    assert rx.feed(_dyn(p, 6, 25.0), now=gap + 0.001) is not None        # the genuine one
+    assert rx.resyncs == 1 and rx.latest("VEH_DYN")["vx"] == pytest.approx(25.0)
+    assert rx.feed(_dyn(p, 7 + 4, 5.0), now=gap + 0.005) is None and rx.feed(_dyn(p, 7, 25.0), now=gap + 0.01)
 
 
 # --- plausibility ----------------------------------------------------------------------------------

@@ -1,0 +1,53 @@
+"""Keyless integrity on the real processes and the real loopback bus (issues #11 and #12): a replay
+attacker, its own process, sends 154 genuine command frames (from a recorded run) 20 cycles ahead of
+the live ECU. Before, that froze the steering for 6 s and the car left the lane; now the plant's
+receiver refuses the replay (its counter runs 4 ahead of the stream it follows) and the run ends in
+the lane, and `hil analyze` marks the run suspect."""
+
+import json
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+
+from tools.analyze import analyze
+from tools.session import free_port, run_session
+
+pytestmark = pytest.mark.slow
+FIXTURE = Path(__file__).parent.parent / "fixtures" / "nominal_short.log.gz"
+
+
+def _short(tmp_path, seconds):
+    from plant.scenario import load_scenario
+    text = Path(load_scenario("nominal").path).read_text()
+    lines = [f"duration_s = {seconds}" if line.startswith("duration_s") else line for line in text.splitlines()]
+    path = tmp_path / "short.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return str(path)
+
+
+def test_a_replay_of_154_command_frames_20_cycles_ahead_does_not_freeze_steering(tmp_path):
+    port = free_port()
+    result = {}
+    session = threading.Thread(target=lambda: result.update(
+        run_session(f"loopback:{port}", _short(tmp_path, 4.0), "planar", tmp_path / "run")))
+    session.start()
+    attacker = subprocess.run([sys.executable, "-m", "tests.integration.replay_attacker", "--bus", f"loopback:{port}",
+                               "--trace", str(FIXTURE), "--shift", "20", "--pairs", "77"],
+                              capture_output=True, text=True, timeout=120, cwd=Path(__file__).parent.parent.parent)
+    session.join(120)
+    assert attacker.returncode == 0, (attacker.stdout, attacker.stderr[-2000:])
+    sent = json.loads(attacker.stdout.strip().splitlines()[-1])
+    assert sent["sent_frames"] == 154
+    plant = result["plant"]
+    rx, gate = plant["rx"], plant["gate"]
+    assert rx["rejected"]["conflict"] + rx["rejected"]["counter_jump"] >= 150       # the replay refused by the receiver
+    assert gate["timeouts"] == 0 and gate["rejected_total"] == 0 and plant["error"] is None, (gate, rx, sent)
+    r = analyze(result["trace"], truth_path=result["truth"])
+    assert abs(r["d_off_m"]) < 0.3 and r["y_rms_m"] < 0.3 and r["collision"] is False   # in the lane, tracking
+    assert r["integrity"] in ("suspect", "failed") and r["kpis_trusted"] is False
+    assert r["integrity_evidence"]["counter_divergence"] > 0
+    steer = [v for k, v in r["messages"].items() if k == "ECU_STEER_CMD"][0]
+    assert steer["period_ms_mean"] == pytest.approx(35.0, abs=0.5)                    # replayed frames not in the timing
