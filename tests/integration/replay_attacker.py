@@ -13,6 +13,8 @@ from dbc.bus import open_bus, parse
 from dbc.codec import load_contract
 from tools.analysis.reading import read_trace
 
+LATE_S = 0.010        # send only within this long of the live command, so the replay lands before the next one
+
 
 def recorded_pairs(trace: str) -> dict:
     contract = load_contract()
@@ -34,7 +36,7 @@ def main() -> int:
     ap.add_argument("--trace", required=True)
     ap.add_argument("--shift", type=int, default=20)
     ap.add_argument("--pairs", type=int, default=77)
-    ap.add_argument("--from-cycle", type=int, default=15)
+    ap.add_argument("--from-cycle", type=int, default=5)
     ap.add_argument("--timeout-s", type=float, default=30.0)
     args = ap.parse_args()
     pairs = recorded_pairs(args.trace)
@@ -48,20 +50,29 @@ def main() -> int:
     live, sent, cycles = None, 0, []
     try:
         while sent < 2 * args.pairs and time.monotonic() < deadline:
-            msg = bus.recv(0.1)
-            if msg is None or msg.arbitration_id != steer_id:
-                continue
-            k = int(contract.decode_raw(msg.arbitration_id, bytes(msg.data))["ecu_cycle"])
-            if live is not None and not 0 < k - live <= 5:
-                continue                      # a copy, or one of our own replayed frames
-            live = k
-            if k < args.from_cycle or k + args.shift not in pairs:
+            try:
+                msg = bus.recv(0.1)
+            except Exception as exc:            # the run ended and the bus went away
+                print(f"replay_attacker: bus closed: {type(exc).__name__}", file=sys.stderr)
+                break
+            newest, seen_at = None, None
+            while msg is not None:              # drain what queued up: act on the live cycle, never a stale one
+                if msg.arbitration_id == steer_id:
+                    k = int(contract.decode_raw(msg.arbitration_id, bytes(msg.data))["ecu_cycle"])
+                    if live is None or 0 < k - live <= 5:      # not a copy, not one of our own replayed frames
+                        live = newest = k
+                        seen_at = msg.timestamp
+                msg = bus.recv(0.0) if msg is not None else None
+            if newest is not None and seen_at and abs(time.time() - seen_at) < 10 and time.time() - seen_at > LATE_S:
+                continue                          # this process was late (a loaded machine): the replay would not
+                                                  # be 20 cycles ahead any more; wait for the next cycle
+            if newest is None or newest < args.from_cycle or newest + args.shift not in pairs:
                 continue
             time.sleep(0.004)                 # after the genuine pair, before the next one
-            for frame in pairs[k + args.shift]:
+            for frame in pairs[newest + args.shift]:
                 bus.send(frame)
                 sent += 1
-            cycles.append(k + args.shift)
+            cycles.append(newest + args.shift)
     finally:
         bus.shutdown()
     print(json.dumps({"sent_frames": sent, "replayed_cycles": cycles}), flush=True)
