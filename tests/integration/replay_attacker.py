@@ -50,19 +50,19 @@ def main() -> int:
     live, sent, cycles = None, 0, []
     try:
         while sent < 2 * args.pairs and time.monotonic() < deadline:
+            newest, seen_at = None, None
             try:
                 msg = bus.recv(0.1)
+                while msg is not None:          # drain what queued up: act on the live cycle, never a stale one
+                    if msg.arbitration_id == steer_id:
+                        k = int(contract.decode_raw(msg.arbitration_id, bytes(msg.data))["ecu_cycle"])
+                        if live is None or 0 < k - live <= 5:      # not a copy, not one of our own replayed frames
+                            live = newest = k
+                            seen_at = msg.timestamp
+                    msg = bus.recv(0.0)
             except Exception as exc:            # the run ended and the bus went away
                 print(f"replay_attacker: bus closed: {type(exc).__name__}", file=sys.stderr)
                 break
-            newest, seen_at = None, None
-            while msg is not None:              # drain what queued up: act on the live cycle, never a stale one
-                if msg.arbitration_id == steer_id:
-                    k = int(contract.decode_raw(msg.arbitration_id, bytes(msg.data))["ecu_cycle"])
-                    if live is None or 0 < k - live <= 5:      # not a copy, not one of our own replayed frames
-                        live = newest = k
-                        seen_at = msg.timestamp
-                msg = bus.recv(0.0) if msg is not None else None
             if newest is not None and seen_at and abs(time.time() - seen_at) < 10 and time.time() - seen_at > LATE_S:
                 continue                          # this process was late (a loaded machine): the replay would not
                                                   # be 20 cycles ahead any more; wait for the next cycle
@@ -74,7 +74,10 @@ def main() -> int:
                 sent += 1
             cycles.append(newest + args.shift)
     finally:
-        bus.shutdown()
+        try:
+            bus.shutdown()
+        except Exception:
+            pass
     print(json.dumps({"sent_frames": sent, "replayed_cycles": cycles}), flush=True)
     return 0 if sent == 2 * args.pairs else 1
 
