@@ -234,3 +234,85 @@ def test_a_receive_thread_that_dies_is_reported_and_turns_the_ecu_to_fault(capsy
     rt = EcuRuntime.__new__(EcuRuntime)
     rt.bus, rt.inputs = DyingBus(), monitor
     assert rt._bus_fault() == monitor.error
+
+
+def test_the_ecu_holds_on_its_plan_under_a_conflict_or_a_few_lost_samples_then_faults():
+    """EcuRuntime._degraded (issues #11, #12): a conflict on the state stream holds the plan up to
+    CONFLICT_FAULT_S, then FAULT with the cause; inputs past the stale limit are bridged up to
+    STATE_HOLD_S; nothing is held before the first valid inputs, without a plan, after FAULT
+    (a reset is due), in lockstep, or with the bus down."""
+    import numpy as np
+
+    from dbc.integrity import CONFLICT_FAULT_S
+    from ecu.runtime import STATE_HOLD_S, STATE_STALE_S, EcuRuntime
+
+    class Inputs:
+        conflict_s = None
+
+        def clock(self):
+            return 10.0
+
+        def conflict(self, now):
+            assert now == 10.0
+            return None if self.conflict_s is None else (self.conflict_s, "conflicting VEH_POSE stream (two senders)")
+
+    rt = EcuRuntime.__new__(EcuRuntime)
+    rt.inputs, rt.had_valid_inputs, rt.plan, rt.lockstep, rt.need_reset, rt.time_dilation = Inputs(), True, np.zeros((30, 5)), False, False, 1.0
+    assert rt._degraded(True, 0.005, None) == (None, None)
+    assert rt._degraded(False, STATE_STALE_S + 0.001, None) == ("stale", None)
+    assert rt._degraded(False, STATE_HOLD_S, None) == ("stale", None)
+    assert rt._degraded(False, STATE_HOLD_S + 0.001, None) == (None, None)          # then FAULT (stale)
+    rt.inputs.conflict_s = 0.1
+    assert rt._degraded(True, 0.005, None) == ("conflict", None)                     # fresh, but a second sender
+    rt.inputs.conflict_s = CONFLICT_FAULT_S + 0.01
+    hold, cause = rt._degraded(True, 0.005, None)
+    assert hold is None and cause.startswith("conflicting VEH_POSE stream") and f"{CONFLICT_FAULT_S:.2f} s" in cause
+    rt.inputs.conflict_s = None
+    for attr, value in (("need_reset", True), ("lockstep", True), ("plan", None), ("had_valid_inputs", False)):
+        saved = getattr(rt, attr)
+        setattr(rt, attr, value)
+        assert rt._degraded(False, STATE_STALE_S + 0.001, None)[0] is None, attr
+        setattr(rt, attr, saved)
+    assert rt._degraded(False, STATE_STALE_S + 0.001, "bus down (closed)") == (None, None)
+
+
+def test_the_input_monitor_refuses_an_implausible_sample_and_reports_a_conflict():
+    import time as _time
+
+    from dbc import messages
+    from dbc.codec import Packer
+    from dbc.contract import VehicleState
+    from ecu.inputs import InputMonitor
+
+    def state(k, x):
+        return VehicleState(plant_step=10 * k, sim_time_s=0.01 * k, vx_mps=25.0, vy_mps=0.0, yaw_rate_radps=0.0, yaw_rad=0.0,
+                            x_m=x, y_m=0.0, road_wheel_angle_rad=0.0, brake_torque_nm=(0.0,) * 4,
+                            wheel_speed_radps=(80.0,) * 4, ax_mps2=0.0, ay_mps2=0.0, drive_torque_nm=0.0)
+
+    packer, now = Packer(), [0.0]
+    frames = []
+    for k in range(6):                                                  # genuine 0..5, then a 30 m jump at 6
+        frames += [(0.01 * k, f) for f in messages.state_frames(packer, state(k, 0.25 * k), 1e-3, k)]
+    frames += [(0.06, f) for f in messages.state_frames(packer, state(6, 0.25 * 6 - 30.0), 1e-3, 6)]
+    frames += [(0.061, f) for f in messages.state_frames(packer, state(6, 0.25 * 6), 1e-3, 6)]   # same counter, other bytes
+
+    class Bus:
+        def recv(self, timeout):
+            if not frames:
+                _time.sleep(0.01)
+                return None
+            now[0], f = frames.pop(0)
+            return f
+
+    monitor = InputMonitor(Bus(), clock=lambda: now[0])
+    monitor.start()
+    deadline = _time.monotonic() + 2
+    while frames and _time.monotonic() < deadline:
+        _time.sleep(0.01)
+    _time.sleep(0.05)
+    monitor.stop()
+    stats = monitor.assembly_stats()
+    assert monitor.snapshots == 6 and monitor.state.x_m == pytest.approx(1.25, abs=0.01)     # the jump not used
+    assert stats["implausible"] == 1 and stats["by_reason"] == {"position": 1}
+    assert monitor.receiver.rejected["conflict"] >= 1
+    assert monitor.conflict(0.07) is not None and monitor.conflict(0.07 + 0.3) is None
