@@ -35,11 +35,12 @@ def test_veh_frames_lost_through_the_gateway_do_not_fault_the_ecu(tmp_path):
     assert set(gateway["faults"]["drop"]) <= {"VEH_TIME", "VEH_DYN", "VEH_POSE", "VEH_STEER_ACC", "VEH_BRAKE", "VEH_WHEEL"}
     assert ecu["samples"]["predicted"] > 50                  # samples with a lost frame were built, not voided
     # a sample is void only when one message was lost 3 times in a row (p = 1e-3 per message and sample);
-    # two voids in a row (4 losses) leave the ECU 30 ms without a snapshot, which is FAULT by design (STATE_STALE_S).
-    # In ~40 % of runs that happens once (700 samples x 6 messages x 1e-4): a FAULT cycle or two, never more here
+    # two voids in a row (4 losses, ~40 % of runs) leave the ECU 30-40 ms without a snapshot: that is bridged
+    # by the last feasible plan up to STATE_HOLD_S = 70 ms (FALLBACK, held_cycles.stale), so no FAULT cycle
     voided = ecu["samples"]["voided"]
     assert voided < 0.02 * ecu["snapshots"]
-    assert _trace_figures(run["trace"])["fault_cycles"] <= 3
+    assert _trace_figures(run["trace"])["fault_cycles"] == 0 and ecu["fault_cycles"] == 0
+    assert ecu["held_cycles"]["stale"] <= 3 and ecu["held_cycles"]["conflict"] == 0
     assert plant["gate"]["timeouts"] == 0 and plant["error"] is None
 
 
