@@ -32,6 +32,10 @@ COUNTER_WINDOW_PERIODS = COUNTER_MAX_DELTA + 0.5
 # not used, not a rejection: the ECU sends each command twice, dbc.messages.COMMAND_COPIES); later it is
 # a repeated counter (a frozen sender)
 DUPLICATE_WITHIN_PERIODS = 0.5
+# this many refused jumps in a row that follow each other, with nothing of the followed stream between
+# them and no conflict active: the same sender after a loss, followed from the last of them (issue #11's
+# "resync to the sender producing a consistent stream"; a second sender interleaves and never gets there)
+RESYNC_JUMP_FRAMES = 3
 # Rejection kinds, in the order the checks run (conflict: dbc.integrity).
 REJECT_KINDS = ("unknown_id", "dlc", "crc", "conflict", "counter_repeated", "counter_jump", "range")
 
@@ -145,6 +149,8 @@ class _RxState:
     recent: dict = field(default_factory=dict)    # counter -> (bytes, position, time) of the frames accepted lately
     position: int = 0                             # the followed stream's counter, unwrapped
     newcomer: int | None = None                   # counter of the last frame refused as a jump
+    newcomer_run: int = 0                         # refused jumps in a row that follow each other
+    interleaved: bool = False                     # the followed stream gave a frame since the last refused jump
 
 
 class Receiver:
@@ -215,17 +221,28 @@ class Receiver:
                     state.counter_fail = min(state.counter_fail + 1, RX_COUNTER_FAIL_LIMIT)
                     return None
                 if delta > COUNTER_MAX_DELTA:
-                    # never switch to the newcomer while the followed stream is alive: a jump is refused;
-                    # a jump that follows the previous refused one is a second consistent stream
+                    # never switch to the newcomer while the followed stream is alive: a jump is refused.
+                    # A jump that follows the previous refused one while the followed stream went on in
+                    # between is a second consistent stream (divergence); RESYNC_JUMP_FRAMES of them in a row
+                    # with nothing from the followed stream between them, and no conflict active, are the
+                    # same sender after a loss (a receiver that fell behind sees no gap): follow it
                     follows = state.newcomer is not None and 0 < e2e.counter_delta(state.newcomer, counter) <= COUNTER_MAX_DELTA
                     state.newcomer = counter
-                    if follows:
+                    if follows and state.interleaved:
+                        state.newcomer_run = 1
                         self.rejected["conflict"] += 1
                         self.conflicts.note(spec.name, "divergence", now)
-                    else:
+                        state.interleaved = False
+                        return None
+                    state.newcomer_run = state.newcomer_run + 1 if follows else 1
+                    state.interleaved = False
+                    if state.newcomer_run < RESYNC_JUMP_FRAMES or self.conflicts.active(now, (spec.name,)) is not None:
                         self.rejected["counter_jump"] += 1
-                    state.counter_fail = min(state.counter_fail + 1, RX_COUNTER_FAIL_LIMIT)
-                    return None
+                        state.counter_fail = min(state.counter_fail + 1, RX_COUNTER_FAIL_LIMIT)
+                        return None
+                    self.resyncs += 1
+                    state.recent.clear()
+                    state.newcomer, state.newcomer_run, delta = None, 0, 0
                 advance = delta
         values = spec.db_message.decode(data, decode_choices=False)
         for signal in spec.db_message.signals:
@@ -234,6 +251,7 @@ class Receiver:
                 self.rejected["range"] += 1
                 return None
         state.counter = counter
+        state.interleaved = True
         self.lost_frames += max(advance - 1, 0)
         state.position += advance
         if counter is not None:

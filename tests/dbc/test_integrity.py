@@ -59,16 +59,26 @@ def test_a_forged_stream_running_ahead_never_wins_while_the_followed_one_is_aliv
     assert rx.stats()["conflicts"]["VEH_DYN"] == {"divergence": 39}
 
 
-def test_the_newcomer_is_followed_only_after_the_followed_stream_fell_silent_for_twice_the_counter_window():
+def test_the_newcomer_is_followed_only_when_the_followed_stream_gives_nothing_between_its_frames():
+    """Three refused jumps in a row that follow each other, with no frame of the followed stream between
+    them and no conflict active: the same sender after a loss the receiver saw no gap for (it fell
+    behind and read a backlog), followed from the third (issue #11's resync to a consistent sender)."""
     rx, p = Receiver(), Packer()
-    window = COUNTER_WINDOW_PERIODS * PERIOD
     assert rx.feed(_dyn(p, 0, 25.0), now=0.0)
-    assert rx.feed(_dyn(p, 6, 5.0), now=0.005) is None and rx.feed(_dyn(p, 7, 5.0), now=0.015) is None
-    assert rx.feed(_dyn(p, 8, 5.0), now=window) is None                  # not yet: the window's edge
-    assert rx.feed(_dyn(p, 9, 5.0), now=window + 0.001) is None          # silent, but 9 is ahead of what 36 ms allow
-    assert rx.feed(_dyn(p, 10, 5.0), now=2 * window) is None
-    assert rx.feed(_dyn(p, 11, 5.0), now=2 * window + 0.001) is not None  # twice the window: any frame
-    assert rx.resyncs == 1 and rx.latest("VEH_DYN")["vx"] == pytest.approx(5.0)
+    assert rx.feed(_dyn(p, 5, 25.0), now=0.001) is None and rx.feed(_dyn(p, 6, 25.0), now=0.002) is None
+    assert rx.feed(_dyn(p, 7, 25.0), now=0.003) is not None and rx.resyncs == 1
+    assert rx.rejected["counter_jump"] == 2 and rx.rejected["conflict"] == 0
+    assert rx.feed(_dyn(p, 8, 25.0), now=0.013) is not None                # and on from there
+    rx2 = Receiver()
+    assert rx2.feed(_dyn(p, 0, 25.0), now=0.0)
+    for k in range(1, 6):                                                   # interleaved with the followed stream
+        assert rx2.feed(_dyn(p, k + 6, 5.0), now=0.01 * k - 0.005) is None
+        assert rx2.feed(_dyn(p, k, 25.0), now=0.01 * k) is not None
+    assert rx2.resyncs == 0 and rx2.rejected["conflict"] == 4 and rx2.conflict(0.05) is not None
+    # with a conflict active, even a run of the newcomer with a genuine frame lost between is not followed
+    for k in range(6, 10):
+        assert rx2.feed(_dyn(p, k + 6, 5.0), now=0.01 * k - 0.005) is None   # the genuine frames 6..9 lost
+    assert rx2.resyncs == 0 and rx2.latest("VEH_DYN")["vx"] == pytest.approx(25.0)
 
 
 def test_after_a_gap_the_stream_a_periodic_sender_could_have_reached_wins_over_one_running_ahead():
