@@ -6,7 +6,7 @@ import dataclasses
 import pytest
 
 from dbc import integrity, messages
-from dbc.codec import COUNTER_WINDOW_PERIODS, Packer, Receiver
+from dbc.codec import Packer, Receiver
 from dbc.contract import VehicleState
 from dbc.limits import ECU_CYCLE_S
 from plant.gate import GATE_RESYNC_REJECTIONS, GATE_TRUST_COMMANDS, SafetyGate
