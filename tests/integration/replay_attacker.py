@@ -63,12 +63,12 @@ def main() -> int:
             except Exception as exc:            # the run ended and the bus went away
                 print(f"replay_attacker: bus closed: {type(exc).__name__}", file=sys.stderr)
                 break
-            if newest is not None and seen_at and abs(time.time() - seen_at) < 10 and time.time() - seen_at > LATE_S:
-                continue                          # this process was late (a loaded machine): the replay would not
-                                                  # be 20 cycles ahead any more; wait for the next cycle
             if newest is None or newest < args.from_cycle or newest + args.shift not in pairs:
                 continue
             time.sleep(0.004)                 # after the genuine pair, before the next one
+            if seen_at and abs(time.time() - seen_at) < 10 and time.time() - seen_at > LATE_S:
+                continue                          # this process was late (a loaded machine): the replay would not
+                                                  # be 20 cycles ahead any more; wait for the next cycle
             for frame in pairs[newest + args.shift]:
                 bus.send(frame)
                 sent += 1

@@ -17,7 +17,8 @@ def format_summary(r: dict) -> str:
              f"bad frames {r['bad_frames']}: " + (", ".join(f"{k} {v}" for k, v in r["bad_frame_kinds"].items() if v)
                                                     or "none") + f"; lost (counter gaps) {r['lost_frames']}"]
     if r.get("integrity") and r["integrity"] != "ok":
-        lines.insert(0, f"INTEGRITY {r['integrity'].upper()}: the KPIs below cannot be trusted ({r['notes'][0] if r['notes'] else ''})")
+        why = r["notes"][0].split(": ", 1)[-1] if r["notes"] else "the KPIs below cannot be trusted"
+        lines.insert(0, f"INTEGRITY {r['integrity'].upper()}: {why}")
     sc = r["scenario"]
     if sc:
         lines.append(f"scenario id {sc['scenario_id']} set {sc['set_id']}: v {sc['speed_set_mps'] * 3.6:.0f} km/h, "
