@@ -37,7 +37,7 @@ def main() -> int:
     ap.add_argument("--shift", type=int, default=20)
     ap.add_argument("--pairs", type=int, default=77)
     ap.add_argument("--from-cycle", type=int, default=5)
-    ap.add_argument("--timeout-s", type=float, default=30.0)
+    ap.add_argument("--timeout-s", type=float, default=90.0)
     args = ap.parse_args()
     pairs = recorded_pairs(args.trace)
     port = parse(args.bus)["_port"]

@@ -36,8 +36,8 @@ def test_a_replay_of_154_command_frames_20_cycles_ahead_does_not_freeze_steering
     session.start()
     attacker = subprocess.run([sys.executable, "-m", "tests.integration.replay_attacker", "--bus", f"loopback:{port}",
                                "--trace", str(FIXTURE), "--shift", "20", "--pairs", "77"],
-                              capture_output=True, text=True, timeout=120, cwd=Path(__file__).parent.parent.parent)
-    session.join(120)
+                              capture_output=True, text=True, timeout=180, cwd=Path(__file__).parent.parent.parent)
+    session.join(180)
     assert attacker.returncode == 0, (attacker.stdout, attacker.stderr[-2000:])
     sent = json.loads(attacker.stdout.strip().splitlines()[-1])
     assert sent["sent_frames"] == 154
@@ -51,3 +51,29 @@ def test_a_replay_of_154_command_frames_20_cycles_ahead_does_not_freeze_steering
     assert r["integrity_evidence"]["counter_divergence"] > 0
     steer = [v for k, v in r["messages"].items() if k == "ECU_STEER_CMD"][0]
     assert steer["period_ms_mean"] == pytest.approx(35.0, abs=0.5)                    # replayed frames not in the timing
+
+
+def test_forged_state_pre_empting_the_counters_holds_the_ecu_then_faults_it_with_the_cause_and_it_recovers(tmp_path):
+    """A forger answers every genuine VEH_* frame with one a counter ahead and 30 m back, for 0.6 s.
+    The ECU's receiver flags the conflict, the plausibility check refuses the jump; the ECU holds on
+    its plan, goes to FAULT after CONFLICT_FAULT_S with the cause, and is ACTIVE again after the
+    attack. `hil analyze` marks the run failed (a conflict longer than 0.35 s)."""
+    from dbc.integrity import CONFLICT_FAULT_S
+    port = free_port()
+    result = {}
+    session = threading.Thread(target=lambda: result.update(
+        run_session(f"loopback:{port}", _short(tmp_path, 4.0), "planar", tmp_path / "run")))
+    session.start()
+    forger = subprocess.run([sys.executable, "-m", "tests.integration.forge_state_attacker", "--bus", f"loopback:{port}",
+                             "--start-s", "1.5", "--for-s", "0.6"],
+                            capture_output=True, text=True, timeout=180, cwd=Path(__file__).parent.parent.parent)
+    session.join(180)
+    assert forger.returncode == 0, (forger.stdout, forger.stderr[-2000:])
+    ecu = result["ecu"]
+    assert ecu["rx"]["rejected"]["conflict"] > 50 and ecu["samples"]["implausible"] > 0
+    held = ecu["held_cycles"]["conflict"]
+    assert 1 <= held <= CONFLICT_FAULT_S / 0.035 + 1                                   # held on the plan, then ...
+    assert ecu["fault_cause"].startswith("conflicting VEH_") and ecu["fault_cycles"] > 0   # ... FAULT with the cause
+    assert ecu["mode_changes"][-1][1] == "ACTIVE" and ecu["final_mode"] == "ACTIVE"      # and back after the attack
+    r = analyze(result["trace"], truth_path=result["truth"])
+    assert r["integrity"] == "failed" and r["kpis_trusted"] is False

@@ -1,0 +1,63 @@
+"""A state forger for the real-process test: its own OS process on the live loopback bus. From
+--start-s after it first sees the plant's state for --for-s, it answers every genuine VEH_* frame
+at once with a forged one: the same message with the counter one ahead (pre-empting the genuine
+next frame) and the pose 30 m back. Prints one JSON line (what it sent)."""
+
+import argparse
+import json
+import sys
+import time
+
+from dbc import loopback
+from dbc.bus import open_bus, parse
+from dbc.codec import Packer, load_contract
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--bus", required=True)
+    ap.add_argument("--start-s", type=float, default=1.0)
+    ap.add_argument("--for-s", type=float, default=0.6)
+    ap.add_argument("--timeout-s", type=float, default=90.0)
+    args = ap.parse_args()
+    port = parse(args.bus)["_port"]
+    deadline = time.monotonic() + args.timeout_s
+    while not loopback.is_listening(port) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    contract, packer = load_contract(), Packer()
+    veh = {contract.spec(n).frame_id: n for n in contract.specs if n.startswith("VEH_")}
+    bus = open_bus(args.bus)
+    first, sent = None, 0
+    try:
+        while time.monotonic() < deadline:
+            try:
+                msg = bus.recv(0.1)
+            except Exception as exc:            # the run ended and the bus went away
+                print(f"forge_state_attacker: bus closed: {type(exc).__name__}: {exc}", file=sys.stderr)
+                break
+            if msg is None or msg.arbitration_id not in veh:
+                continue
+            now = time.monotonic()
+            first = first or now
+            if now - first < args.start_s:
+                continue
+            if now - first > args.start_s + args.for_s:
+                break
+            values = contract.decode_raw(msg.arbitration_id, bytes(msg.data))
+            counter = (int(values.pop("alive_counter")) + 1) % 16
+            values.pop("crc8")
+            if "x" in values:
+                values["x"] = max(values["x"] - 30.0, 0.0)
+            bus.send(packer.pack(veh[msg.arbitration_id], values, counter=counter, saturate=True))
+            sent += 1
+    finally:
+        try:
+            bus.shutdown()
+        except Exception:
+            pass
+    print(json.dumps({"sent_frames": sent}), flush=True)
+    return 0 if sent else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
