@@ -67,6 +67,7 @@ _SCENARIO_SIGNALS = {   # ScenarioInfo field -> (message, signal)
 _INT_FIELDS = ("scenario_id", "set_id")
 MAX_PREDICT_SAMPLES = 2      # a missing frame is predicted from one at most this many samples (20 ms of state) older
 LATE_FRAME_PERIODS = 4       # a frame behind the open sample is a late one only within this many periods
+STALL_PERIODS = 4            # ... and a sample not yet built takes frames of its counter for 4 x that long
 
 
 @dataclass(frozen=True)
@@ -235,7 +236,7 @@ class SampleAssembler:
             # a late frame of an earlier sample (reordered): keep it, do not reopen
             self._latest[name] = (self._open[1] - (self._open[0] - counter) % 16, values, now)
             return None
-        elif counter != self._open[0] or now - self._open_t > self._late_s:   # a new sample (or 16 lost)
+        elif counter != self._open[0] or self._stale_open(now):               # a new sample (or 16 lost)
             closing = self._open[1]
             self._open = (counter, closing + ((counter - self._open[0]) % 16 or 16))
             self._open_t = now
@@ -245,6 +246,14 @@ class SampleAssembler:
         if name == self.trigger and self._tried != self._open[1]:
             out = self._emit(self._open[1], now)
         return out
+
+    def _stale_open(self, now: float) -> bool:
+        """The same counter as the open sample, but so long after its first frame that it is a new one
+        (16 lost). Not while the open sample is still unbuilt (its trigger has not come) and the wait is
+        within STALL_PERIODS x the late window: a sample whose frames were spread by a stalled sender
+        or receiver (seen in lockstep on a loaded machine: both halves voided, the run stalled)."""
+        waited = now - self._open_t
+        return waited > self._late_s and (self._tried == self._open[1] or waited > STALL_PERIODS * self._late_s)
 
     def _emit(self, number: int, now: float):
         self._tried = number

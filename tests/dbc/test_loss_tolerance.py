@@ -109,3 +109,15 @@ def test_a_late_frame_of_the_previous_sample_does_not_open_a_new_one():
         if state is not None:
             got.append(state.plant_step)
     assert got == [0, 10, 20]
+
+
+def test_a_sample_whose_frames_a_stall_spread_out_is_built_once_not_voided():
+    """Seen in lockstep on a loaded machine: the six frames of one sample arrived over more than the
+    late window; both halves were voided and the lockstep run stalled for want of that sample."""
+    asm, rx = messages.tolerant_state_assembler(PERIOD), Receiver()
+    first, second = _samples(2)
+    times = [0.0, 0.0001, 0.06, 0.0601, 0.0602, 0.0603]              # a 60 ms stall after the second frame
+    built = [asm.feed(*rx.feed(f, now=t), t) for f, t in zip(first, times)]
+    assert [s is not None for s in built] == [False] * 5 + [True] and asm.voided == 0 and asm.complete == 1
+    built = [asm.feed(*rx.feed(f, now=0.2 + t), 0.2 + t) for f, t in zip(second, times)]
+    assert sum(s is not None for s in built) == 1 and asm.voided == 0 and asm.complete == 2
