@@ -16,7 +16,6 @@ from tools.analyze import analyze
 from tools.session import free_port, run_session
 
 pytestmark = pytest.mark.slow
-FIXTURE = Path(__file__).parent.parent / "fixtures" / "nominal_short.log.gz"
 
 
 def _short(tmp_path, seconds):
@@ -29,13 +28,17 @@ def _short(tmp_path, seconds):
 
 
 def test_a_replay_of_154_command_frames_20_cycles_ahead_does_not_freeze_steering(tmp_path):
+    # the genuine frames to replay: a recorded run 2 s longer than the attacked one, so there are cycles
+    # to spare when the attacker skips one it saw too late on a loaded machine
+    (tmp_path / "rec").mkdir()
+    recorded = run_session("loopback", _short(tmp_path / "rec", 6.0), "planar", tmp_path / "rec", truth=False)["trace"]
     port = free_port()
     result = {}
     session = threading.Thread(target=lambda: result.update(
         run_session(f"loopback:{port}", _short(tmp_path, 4.0), "planar", tmp_path / "run")))
     session.start()
     attacker = subprocess.run([sys.executable, "-m", "tests.integration.replay_attacker", "--bus", f"loopback:{port}",
-                               "--trace", str(FIXTURE), "--shift", "20", "--pairs", "77"],
+                               "--trace", recorded, "--shift", "20", "--pairs", "77"],
                               capture_output=True, text=True, timeout=180, cwd=Path(__file__).parent.parent.parent)
     session.join(180)
     assert attacker.returncode == 0, (attacker.stdout, attacker.stderr[-2000:])
