@@ -26,6 +26,7 @@ import pytest
 from dbc import messages
 from dbc.codec import load_contract
 from dbc.limits import ECU_CYCLE_S, GATE_COMMAND_TIMEOUT_CYCLES
+from ecu.runtime import STATE_HOLD_S
 from tools.session import run_session
 
 pytestmark = [pytest.mark.timing, pytest.mark.slow]
@@ -38,11 +39,15 @@ MAX_GAP_S = ECU_CYCLE_S + 0.010 + 0.008
 
 def _frames(trace):
     contract = load_contract()
-    out = {}
+    out, last = {}, {}
     for msg in can.LogReader(str(trace)):
         spec = contract.by_id.get(msg.arbitration_id)
         if spec is None:
             continue
+        data = bytes(msg.data)
+        if last.get(spec.name) == data:        # the second copy of a command (dbc.messages.COMMAND_COPIES)
+            continue
+        last[spec.name] = data
         out.setdefault(spec.name, []).append((msg.timestamp, contract.decode_raw(msg.arbitration_id, msg.data)))
     return out
 
@@ -118,7 +123,9 @@ def test_injected_solver_delay_falls_back_on_rhythm_and_counts_each_miss(tmp_pat
     assert periods.min() >= ECU_CYCLE_S - 0.010 - 0.008, "two commands in one cycle (burst)"
 
 
-def test_plant_silence_gives_fault_within_two_cycles_then_recovery(tmp_path):
+def test_plant_silence_gives_fault_within_three_cycles_then_recovery(tmp_path):
+    """Inputs 30-70 ms old are bridged by the plan (ecu.runtime.STATE_HOLD_S), older is FAULT: the first
+    tick more than 70 ms after the last sample, at most 70 + 35 ms after it."""
     silence_at, silence_for = 3.0, 0.6
     run = run_session("loopback", "nominal", "planar", tmp_path,
                       plant_args=["--silence-at", str(silence_at), "--silence-for", str(silence_for)])
@@ -132,7 +139,7 @@ def test_plant_silence_gives_fault_within_two_cycles_then_recovery(tmp_path):
     status = [(ts, v) for ts, v in frames["ECU_STATUS"]]
     fault_t = [ts for ts, v in status if v["ecu_mode"] == fault and last_state < ts < resumed]
     assert fault_t, "ECU never reported FAULT while the plant was silent"
-    assert fault_t[0] - last_state <= 2 * ECU_CYCLE_S + 0.010, fault_t[0] - last_state
+    assert fault_t[0] - last_state <= STATE_HOLD_S + ECU_CYCLE_S + 0.010, fault_t[0] - last_state
     # safe commands while in FAULT: steering held, brakes never rising
     cmds = [(ts, v) for ts, v in frames["ECU_STEER_CMD"] if fault_t[0] <= ts <= fault_t[-1]]
     brakes = [(ts, v) for ts, v in frames["ECU_BRAKE_CMD"] if fault_t[0] <= ts <= fault_t[-1]]
