@@ -83,6 +83,7 @@ _INT_FIELDS = ("scenario_id", "set_id", "frame_seq")
 FRAME_MODULO = 16            # VEH_TIME / SCN_BRAKE frame_seq: 4 bits
 MAX_PREDICT_SAMPLES = 2      # a missing frame is predicted from one at most this many samples (20 ms of state) older
 LATE_FRAME_PERIODS = 4       # a frame behind the open sample is a late one only within this many periods
+STALL_PERIODS = 4            # ... and a sample not yet built takes frames of its counter for 4 x that long
 
 
 @dataclass(frozen=True)
@@ -146,6 +147,20 @@ def command_frames(packer: Packer, command: Command):
     steer = {"road_wheel_angle_cmd": command.road_wheel_angle_cmd_rad, "ecu_cycle": command.ecu_cycle}   # rolls over (DBC)
     frames = [packer.pack("ECU_BRAKE_CMD", brake, counter=counter), packer.pack("ECU_STEER_CMD", steer, counter=counter)]
     return _signed(packer, COMMAND_AUTH, frames, command.ecu_cycle)   # freshness: the full ECU cycle k
+
+
+# Each command goes out this many times back to back (brake copies, then steer copies; identical bytes):
+# a copy the receiver already has is a duplicate (dbc.codec), a lost frame costs nothing. With 10 %
+# independent frame loss a cycle's steer frame is then lost with 1 %, not 10 %, and the gate's timeout
+# (3 cycles without a command) is not reached by chance (docs/can-contract.md §3.3). +1.6 % bus load.
+COMMAND_COPIES = 2
+
+
+def transmitted_command_frames(packer: Packer, command: Command):
+    """What the ECU sends for a command: COMMAND_COPIES of each frame, the steer frames last, then
+    the authenticator once with the SecOC profile on (a copy would only be refused as stale)."""
+    brake, steer, *auth = command_frames(packer, command)
+    return [brake] * COMMAND_COPIES + [steer] * COMMAND_COPIES + auth
 
 
 def command(values: dict) -> Command:
@@ -242,7 +257,7 @@ class SampleAssembler:
             # a late frame of an earlier sample (reordered): keep it, do not reopen
             self._latest[name] = (self._open[1] - (self._open[0] - counter) % 16, values, now)
             return None
-        elif counter != self._open[0] or now - self._open_t > self._late_s:   # a new sample (or 16 lost)
+        elif counter != self._open[0] or self._stale_open(now):               # a new sample (or 16 lost)
             closing = self._open[1]
             self._open = (counter, closing + ((counter - self._open[0]) % 16 or 16))
             self._open_t = now
@@ -252,6 +267,14 @@ class SampleAssembler:
         if name == self.trigger and self._tried != self._open[1]:
             out = self._emit(self._open[1], now)
         return out
+
+    def _stale_open(self, now: float) -> bool:
+        """The same counter as the open sample, but so long after its first frame that it is a new one
+        (16 lost). Not while the open sample is still unbuilt (its trigger has not come) and the wait is
+        within STALL_PERIODS x the late window: a sample whose frames were spread by a stalled sender
+        or receiver (seen in lockstep on a loaded machine: both halves voided, the run stalled)."""
+        waited = now - self._open_t
+        return waited > self._late_s and (self._tried == self._open[1] or waited > STALL_PERIODS * self._late_s)
 
     def _emit(self, number: int, now: float):
         self._tried = number

@@ -6,13 +6,18 @@ the freshest frames, predicting the missing group from its previous frame over a
 10 ms periods. A receive thread that dies sets `error` (the runtime goes to FAULT).
 
 A track re-bases the road frame (VEH_TIME / SCN_BRAKE frame_seq, plant/track.py): a snapshot is
-handed out only with the scenario announced for its own frame, never with another frame's."""
+handed out only with the scenario announced for its own frame, never with another frame's.
+
+Integrity (dbc.integrity): a state sample that does not follow the last one (position, yaw,
+steering) is not used and counted; `conflict(now)` tells the runtime that a second sender is at
+work on the VEH_* stream (the runtime then holds on its plan, and goes to FAULT after
+dbc.integrity.CONFLICT_FAULT_S)."""
 
 import sys
 import threading
 import time
 
-from dbc import messages, secoc
+from dbc import integrity, messages, secoc
 from dbc.codec import Receiver, load_contract
 
 SNAPSHOT_LOG = 4096          # snapshots kept in the log of the stop summary (40 s of 10 ms samples)
@@ -32,6 +37,7 @@ class InputMonitor:
         period_s = load_contract().spec("VEH_TIME").cycle_time_s
         self._states = messages.tolerant_state_assembler(period_s)
         self._scenarios = messages.scenario_assembler()
+        self.plausibility = integrity.PlausibilityFilter()
         self._lock = threading.Lock()
         self._new_state = threading.Condition(self._lock)
         self.state = None            # latest VehicleState
@@ -83,6 +89,8 @@ class InputMonitor:
                 self._new_state.notify_all()     # a lockstep ECU waiting for a sample learns of the end at once
             return
         state = self._states.feed(name, values, counter, now)
+        if state is not None and not self.plausibility.check(state, now, self.conflict(now) is not None):
+            return                           # an implausible jump: counted, not used
         if state is not None:
             with self._new_state:
                 if state.frame_seq != self._frame:     # a re-base: the other frames' scenarios are history
@@ -121,10 +129,14 @@ class InputMonitor:
                 self._new_state.wait(remaining)
             return self.state, self.snapshots, self._scenario_of_state()
 
+    def conflict(self, now: float):
+        """(duration_s, cause) of a conflict on the state stream still active at `now`, or None."""
+        return self.receiver.conflict(now, messages.STATE_MESSAGES)
+
     def assembly_stats(self) -> dict:
         """The sample assembler's counts; with the SecOC profile its verification counts; the snapshot log."""
-        return {**self._states.stats(), "secoc": self.secure.stats() if self.secure is not None else None,
-                "snapshot_log": self.snapshot_log}
+        return {**self._states.stats(), **self.plausibility.stats(),
+                "secoc": self.secure.stats() if self.secure is not None else None, "snapshot_log": self.snapshot_log}
 
     @property
     def rejected_frames(self) -> int:

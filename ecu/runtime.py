@@ -39,7 +39,7 @@ import time
 
 import numpy as np
 
-from dbc import messages
+from dbc import integrity, messages
 from dbc.codec import Packer
 from dbc.limits import BRAKE_REMEET_GAP_NM, ECU_CYCLE_S, GATE_BRAKE_RELEASE_NMPS
 from dbc.messages import BusSolverStatus, EcuMode
@@ -61,7 +61,8 @@ SEND_SLOT_S = 0.00215            # commands ready earlier leave at tick + 2.15 m
 PREFETCH_LEAD_S = 0.0045         # the RTI preparation phase this long before the tick (0: off, both phases after it)
 SPECULATE_LEAD_S = 0.002         # the feedback phase ahead on the latest snapshot, kept if still the latest at the tick (0: off)
 RESPECULATE_STOP_S = 0.001       # ... and again on each newer snapshot until this long before the tick (then wait_next's spin)
-STATE_STALE_S = 0.030            # 3 periods of the 10 ms state frames: FAULT by the 2nd cycle after they stop
+STATE_STALE_S = 0.030            # 3 periods of the 10 ms state frames: older ones are not solved on ...
+STATE_HOLD_S = 0.070             # ... but bridged by the last feasible plan up to this age (two cycles), then FAULT
 LATE_START_S = 0.001             # a wake-up later than this after the tick is an overrun
 FAULT_BRAKE_RELEASE_NMPS = GATE_BRAKE_RELEASE_NMPS
 GC_SLACK_S = 0.020               # young-generation collection only with this much slack left in the cycle
@@ -130,10 +131,18 @@ class EcuRuntime:
         if timed and lateness_s > self.late_start_s:
             c.overruns += 1
         state, scenario, input_age, fresh = self._snapshot(tick_s)
+        hold, cause = self._degraded(fresh, input_age, self._bus_fault())
+        if cause:
+            fresh, self.fault_cause = False, cause
         if fresh and state.frame_seq != self.frame_seq:       # a re-base (a track's next local frame): cold start
             self.need_reset, self.frame_seq = True, state.frame_seq
         outcome, status, command = None, BusSolverStatus.NOT_RUN, None
-        if not fresh:
+        if hold:                                              # on the last feasible plan, no solve (docs/timing.md §3)
+            c.held_cycles[hold] += 1
+            c.fallback_cycles += 1
+            self._set_mode(EcuMode.FALLBACK, k)
+            command = self._fallback_command(k)
+        elif not fresh:
             if self.had_valid_inputs:                         # inputs lost: FAULT, the safe command
                 c.stale_input_cycles += 1
                 c.fault_cycles += 1
@@ -182,6 +191,22 @@ class EcuRuntime:
             if bus_fault != self.fault_cause and self.had_valid_inputs:
                 self.fault_cause = bus_fault
         return state, scenario, input_age, fresh
+
+    def _degraded(self, fresh: bool, input_age: float, bus_fault) -> tuple:
+        """(hold, fault cause): run this cycle on the last feasible plan without a solve, as a deadline
+        miss does. 'conflict': a second sender on the state stream (dbc.integrity), up to
+        CONFLICT_FAULT_S, then FAULT with the cause; 'stale': inputs older than the stale limit but not
+        than STATE_HOLD_S (a few lost frames, issue #11)."""
+        if not self.had_valid_inputs or bus_fault or self.plan is None:
+            return None, None
+        conflict = self.inputs.conflict(self.inputs.clock())
+        if conflict is not None:
+            if conflict[0] > integrity.CONFLICT_FAULT_S * self.time_dilation:
+                return None, f"{conflict[1]} for more than {integrity.CONFLICT_FAULT_S:.2f} s"
+            return "conflict", None
+        if not fresh and not self.lockstep and not self.need_reset and input_age <= STATE_HOLD_S * self.time_dilation:
+            return "stale", None
+        return None, None
 
     def _judge(self, k: int, outcome: Outcome | None):
         """The solve's outcome (None: late) -> the bus's solver status and the command: step 1
@@ -237,7 +262,7 @@ class EcuRuntime:
             self.mode = mode
 
     def _command_frames(self, k: int, angle: float, brake):
-        return messages.command_frames(self.packer, messages.Command(k + self.first_cycle, angle, tuple(float(b) for b in brake)))
+        return messages.transmitted_command_frames(self.packer, messages.Command(k + self.first_cycle, angle, tuple(float(b) for b in brake)))
 
     def rate_start(self, state, reset: bool):
         """Brake torques the next command's rate limits start from: what was sent, or the torques

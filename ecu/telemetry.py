@@ -22,6 +22,7 @@ class Counters:
     fault_cycles: int = 0
     stale_input_cycles: int = 0
     init_cycles: int = 0
+    held_cycles: dict = field(default_factory=lambda: {"stale": 0, "conflict": 0})   # FALLBACK without a solve
     consecutive_misses: int = 0
     consecutive_misses_max: int = 0
     max_lateness_s: float = 0.0
@@ -99,6 +100,7 @@ def summary(ecu, wall_s: float, cpu_s: float) -> dict:
         "skipped_slots": c.skipped_slots, "max_lateness_ms": round(c.max_lateness_s * 1e3, 4),
         "consecutive_misses_max": c.consecutive_misses_max, "solver_failures": c.solver_failures,
         "fallback_cycles": c.fallback_cycles, "fault_cycles": c.fault_cycles, "init_cycles": c.init_cycles,
+        "held_cycles": dict(c.held_cycles),
         "stale_input_cycles": c.stale_input_cycles, "rejected_frames": ecu.inputs.rejected_frames,
         "rx": ecu.inputs.receiver.stats(), "snapshots": ecu.inputs.snapshots,
         "samples": ecu.inputs.assembly_stats(), "remeet_cycles": ecu.remeets,
