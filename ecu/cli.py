@@ -5,7 +5,7 @@ import sys
 
 from dbc.bus import BUS_GIVE_UP_S
 from dbc.cli_policy import add_bus_argument, add_debug_argument, run
-from dbc.process import RT_PRIORITY_ECU
+from dbc.realtime import RT_PRIORITY_ECU
 from ecu.layout import CONTROLLERS
 from ecu.runtime import PREFETCH_LEAD_S, SEND_DEADLINE_S, SEND_SLOT_S, SPECULATE_LEAD_S
 

@@ -39,12 +39,12 @@ import time
 
 import numpy as np
 
-from dbc import messages
+from dbc import messages, realtime
 from dbc.codec import Packer
 from dbc.limits import BRAKE_REMEET_GAP_NM, ECU_CYCLE_S, GATE_BRAKE_RELEASE_NMPS
 from dbc.messages import BusSolverStatus, EcuMode
-from dbc.process import RT_PRIORITY_ECU
-from ecu import rt, telemetry
+from dbc.realtime import RT_PRIORITY_ECU
+from ecu import telemetry
 from ecu.inputs import InputMonitor
 from ecu.output import FrameWriter, OutputSlot
 from ecu.scheduler import CycleClock, sleep_until
@@ -283,14 +283,14 @@ class EcuRuntime:
         if k % GC_EVERY_CYCLES == 0 and next_tick_s - time.monotonic() > GC_SLACK_S:
             gc.collect(0)
         if k % RSS_EVERY_CYCLES == 0:
-            self.rss.append(rt.rss_bytes())
+            self.rss.append(realtime.rss_bytes())
 
     def run(self, rt_priority=RT_PRIORITY_ECU, cpus=None) -> dict:
         self.warm_up_solve_ms = round(self.controller.warm_up() * 1e3, 3)   # before the first cycle
         self.inputs.start()
-        self.rt_notes = rt.apply(rt_priority if not self.lockstep else None, cpus)
-        rt.freeze_gc()
-        self.rss.append(rt.rss_bytes())
+        self.rt_notes = realtime.apply_ecu(rt_priority if not self.lockstep else None, cpus)
+        realtime.freeze_gc()
+        self.rss.append(realtime.rss_bytes())
         t_wall, t_cpu = time.monotonic(), time.process_time()
         try:
             self.runner.run()
@@ -298,7 +298,7 @@ class EcuRuntime:
             self.worker.stop()
             self.inputs.stop()
             gc.enable()
-        self.rss.append(rt.rss_bytes())
+        self.rss.append(realtime.rss_bytes())
         return telemetry.summary(self, time.monotonic() - t_wall, time.process_time() - t_cpu)
 
 

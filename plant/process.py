@@ -21,7 +21,8 @@ from collections import deque
 from dbc import messages
 from dbc.codec import Packer, Receiver
 from dbc.limits import ECU_CYCLE_S
-from dbc.process import RT_PRIORITY_PLANT, drop_realtime, emit_summary, set_fifo, stop_on_signals
+from dbc.process import emit_summary, stop_on_signals
+from dbc.realtime import RT_PRIORITY_PLANT, drop_realtime, set_fifo
 from plant.gate import SafetyGate
 
 TICK_S = 0.002                       # real-time loop period: two 1 kHz steps per wake-up

@@ -7,7 +7,7 @@ import threading
 
 import pytest
 
-from dbc.process import drop_realtime, set_fifo
+from dbc.realtime import drop_realtime, set_fifo
 
 
 def _fifo_permitted() -> bool:

@@ -10,14 +10,9 @@ from dbc.bus import BusSpecError
 
 def pick_bus() -> str:
     """vcan0 if usable; else bring it up where this kernel and user can; else the loopback bus."""
-    from dbc.bus import socketcan_status
+    from dbc.busenv import resolve
     from tools.vcan import vcan_up
-    ok, reason = socketcan_status("vcan0")
-    if not ok:
-        ok, reason = vcan_up("vcan0")
-    chosen = "socketcan:vcan0" if ok else "loopback"
-    print(f"hil demo: bus {chosen} ({reason})", file=sys.stderr, flush=True)
-    return chosen
+    return resolve("auto", bring_up=vcan_up, prefix="hil demo: ")
 
 
 def demo(bus="auto", scenario="nominal", controller="planar", out_dir="out/demo", lockstep=False, ecu_args=(),

@@ -299,7 +299,8 @@ class FaultGateway:
 
 def main(args) -> int:
     from dbc.bus import BusSpecError, ResilientBus
-    from dbc.process import RT_PRIORITY_BUS, emit_summary, set_fifo, stop_on_signals
+    from dbc.process import emit_summary, stop_on_signals
+    from dbc.realtime import RT_PRIORITY_BUS, set_fifo
     try:
         rules, seed = parse_spec(args.spec)
     except FaultSpecError as exc:

@@ -8,22 +8,16 @@ to the plant's bus; the recorder stays on the plant's side, so the trace shows w
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from contextlib import contextmanager
 from pathlib import Path
 
-from dbc.bus import parse, resolve
+from dbc.busenv import free_port, parse_spec, resolve, start_loopback_server, stop_server
 
+__all__ = ["bus_for_run", "free_port", "run_session"]
 PY = sys.executable
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @contextmanager
@@ -35,24 +29,16 @@ def bus_for_run(spec: str, servers: list | None = None):
         yield spec
         return
     from dbc import loopback
-    port = parse(spec)["_port"]
+    port = parse_spec(spec).port
     if loopback.is_listening(port):          # somebody else's bus: use a private one instead
         port = free_port()
-    proc = subprocess.Popen([PY, "-m", "dbc.loopback", "--port", str(port), "--idle-exit-s", "-1"],
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    proc = start_loopback_server(port)
     if servers is not None:
         servers.append(proc)
     try:
-        line = proc.stdout.readline()
-        if "ready" not in line:
-            raise RuntimeError(f"loopback bus server failed to start: {line.strip()}")
         yield f"loopback:{port}"
     finally:
-        proc.terminate()
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_server(proc)
 
 
 def _start(args, log_path: Path, **kw):

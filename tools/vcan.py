@@ -12,23 +12,17 @@ only, no network traffic.
 from __future__ import annotations
 
 import argparse
-import errno
 import json
 import os
 import platform
 import shutil
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
+from dbc.busenv import NO_CAN_HINT, af_can_problem, interface_state, socketcan_status
+
 __all__ = ["vcan_status", "vcan_up", "main_status", "main_up"]
-
-ARPHRD_CAN = 280  # /sys/class/net/<if>/type of a CAN interface
-IFF_UP = 0x1
-
-_NO_CAN_HINT = "use --bus loopback, or run the vcan0 test in a VM (tools/vm.py)"
-
 
 def _kernel_has_can_modules(module: str = "can") -> bool | None:
     """True/False if /lib/modules/<running kernel> tells; None if it can't be seen."""
@@ -45,66 +39,20 @@ def _kernel_has_can_modules(module: str = "can") -> bool | None:
     return any((moddir / "kernel" / sub).glob(f"{module}.ko*"))
 
 
-def _af_can_problem() -> str | None:
-    """None if an AF_CAN raw socket can be created here, else a one-line reason."""
-    if not sys.platform.startswith("linux"):
-        return f"SocketCAN needs Linux (this is {sys.platform}); {_NO_CAN_HINT}"
-    if not hasattr(socket, "AF_CAN") or not hasattr(socket, "CAN_RAW"):
-        return f"this Python has no AF_CAN support; {_NO_CAN_HINT}"
-    try:
-        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
-    except OSError as e:
-        if e.errno in (errno.EAFNOSUPPORT, errno.EPROTONOSUPPORT):
-            return (
-                f"this kernel ({platform.release()}) has no SocketCAN "
-                f"(AF_CAN socket: {e.strerror}); {_NO_CAN_HINT}"
-            )
-        return f"cannot open an AF_CAN socket ({e.strerror or e}); {_NO_CAN_HINT}"
-    s.close()
-    return None
-
-
-def _sysfs(channel: str) -> Path:
-    return Path("/sys/class/net") / channel
-
-
 def _up_cmd(channel: str) -> str:
     return "hil vcan up" + ("" if channel == "vcan0" else f" --channel {channel}")
 
 
-def _iface_state(channel: str) -> str | None:
-    """None if the interface exists, is CAN and is up; else what is wrong (short)."""
-    p = _sysfs(channel)
-    if not p.exists():
-        return f"no interface {channel}"
-    try:
-        typ = int((p / "type").read_text().strip())
-        flags = int((p / "flags").read_text().strip(), 16)
-    except (OSError, ValueError):
-        return None  # can't tell from sysfs; let the bind decide
-    if typ != ARPHRD_CAN:
-        return f"interface {channel} exists but is not a CAN interface (type {typ})"
-    if not flags & IFF_UP:
-        return f"interface {channel} is down"
-    return None
-
-
-def _iface_problem(channel: str) -> str | None:
-    state = _iface_state(channel)
-    if state is None or "not a CAN interface" in state:
-        return state
-    return f"{state}; bring it up with `{_up_cmd(channel)}` (needs root)"
-
-
 def vcan_status(channel: str = "vcan0") -> tuple[bool, str]:
-    """Can python-can's ``socketcan`` interface open ``channel`` here, natively?
+    """Can python-can's ``socketcan`` interface open ``channel`` here, natively? The bus
+    layer's probe (dbc.busenv.socketcan_status), then python-can's own open.
 
     Returns ``(usable, reason)``; ``reason`` is a one-line, user-facing message
     (what is wrong and what to do, or what was found when usable).
     """
-    problem = _af_can_problem() or _iface_problem(channel)
-    if problem:
-        return False, problem
+    ok, reason = socketcan_status(channel)
+    if not ok:
+        return False, reason.replace("`hil vcan up`", f"`{_up_cmd(channel)}`")
     try:
         import can  # imported late: slow, and not needed to say "no AF_CAN"
 
@@ -143,17 +91,17 @@ def vcan_up(channel: str = "vcan0") -> tuple[bool, str]:
     ok, why = vcan_status(channel)
     if ok:
         return True, f"{channel} is already up"
-    problem = _af_can_problem()
+    problem = af_can_problem()
     if problem:
         # Creating the socket auto-loads can.ko where the kernel has it; if
         # that failed, try explicitly (gives a better error) before giving up.
         if _is_root() and shutil.which("modprobe") and _kernel_has_can_modules("can"):
             _run(["modprobe", "can"])
             _run(["modprobe", "can_raw"])
-            problem = _af_can_problem()
+            problem = af_can_problem()
         if problem:
             return False, problem
-    state = _iface_state(channel)
+    state = interface_state(channel)
     if state and "not a CAN interface" in state:
         return False, f"{state}: choose another --channel"
     if not _is_root():
@@ -166,7 +114,7 @@ def vcan_up(channel: str = "vcan0") -> tuple[bool, str]:
         return False, "`ip` not found: install iproute2 (apt-get install iproute2)"
 
     done: list[str] = []
-    if not _sysfs(channel).exists():
+    if not (Path("/sys/class/net") / channel).exists():
         if not Path("/sys/module/vcan").exists():
             rc, out = _run(["modprobe", "vcan"])
             if rc != 0 and not Path("/sys/module/vcan").exists():
@@ -178,11 +126,11 @@ def vcan_up(channel: str = "vcan0") -> tuple[bool, str]:
                 )
                 return False, (
                     f"{hint} ({out or f'modprobe exit {rc}'}); on Ubuntu install "
-                    f"linux-modules-extra-{platform.release()}; else {_NO_CAN_HINT}"
+                    f"linux-modules-extra-{platform.release()}; else {NO_CAN_HINT}"
                 )
             done.append("modprobe vcan")
         rc, out = _run(["ip", "link", "add", "dev", channel, "type", "vcan"])
-        if rc != 0 and not _sysfs(channel).exists():
+        if rc != 0 and not (Path("/sys/class/net") / channel).exists():
             return False, f"ip link add dev {channel} type vcan failed: {out}"
         done.append(f"ip link add dev {channel} type vcan")
     rc, out = _run(["ip", "link", "set", "up", channel])

@@ -9,20 +9,36 @@ import cantools
 import pytest
 
 from dbc import DBC_PATH
-from dbc.bus import BusSpecError, open_bus, parse, socketcan_status
+from dbc.bus import BusSpecError, open_bus, socketcan_status
+from dbc.busenv import parse_spec
 from dbc.codec import Packer, Receiver
 from tools.bus_check import check
 
 
 def test_specs_parse_and_bad_specs_say_what_to_do():
-    assert parse("socketcan:vcan1") == {"interface": "socketcan", "channel": "vcan1"}
-    assert parse("loopback:6000")["channel"] == "ws://127.0.0.1:6000/"
-    assert parse("interface=pcan,channel=PCAN_USBBUS1,bitrate=500000") == {
+    assert parse_spec("socketcan:vcan1").config == {"interface": "socketcan", "channel": "vcan1"}
+    loop = parse_spec("loopback:6000")
+    assert loop.config["channel"] == "ws://127.0.0.1:6000/" and loop.port == 6000 and loop.kind == "loopback"
+    assert parse_spec("interface=pcan,channel=PCAN_USBBUS1,bitrate=500000").config == {
         "interface": "pcan", "channel": "PCAN_USBBUS1", "bitrate": 500000}
     for bad, hint in (("", "empty"), ("serial", "unknown bus spec"), ("loopback:x", "bad loopback port"),
-                      ("channel=can0", "needs interface")):
+                      ("loopback:99999", "outside 1-65535"), ("channel=can0", "needs interface"),
+                      ("interface=pcan,bitrate", "key=value")):
         with pytest.raises(BusSpecError, match=hint):
-            parse(bad)
+            parse_spec(bad)
+
+
+def test_key_value_specs_are_typed_like_python_cans_config_so_false_is_false():
+    config = parse_spec("interface=virtual,channel=x,receive_own_messages=False,bitrate=500000,timing=0.5").config
+    assert config["receive_own_messages"] is False          # not the (truthy) string "False"
+    assert config["bitrate"] == 500000 and config["timing"] == 0.5 and config["channel"] == "x"
+    # and python-can gets it so: with receive_own_messages=False a virtual bus does not hear itself
+    bus = open_bus("interface=virtual,channel=own-test,receive_own_messages=False")
+    try:
+        bus.send(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False))
+        assert bus.recv(0.05) is None
+    finally:
+        bus.shutdown()
 
 
 def test_socketcan_that_is_not_there_is_refused_with_a_reason():
@@ -97,17 +113,15 @@ def test_a_port_held_by_something_else_is_refused_within_2_s():
 
 
 def _server(port):
-    proc = subprocess.Popen([sys.executable, "-m", "dbc.loopback", "--port", str(port), "--idle-exit-s", "-1"],
-                            stdout=subprocess.PIPE, text=True)
-    assert "ready" in proc.stdout.readline()
-    return proc
+    from dbc.busenv import start_loopback_server
+    return start_loopback_server(port)
 
 
 def test_resilient_bus_reconnects_when_the_server_comes_back_and_gives_up_when_not(capsys):
     import io
 
     from dbc.bus import ResilientBus
-    from tools.session import free_port
+    from dbc.busenv import free_port
     port = free_port()
     server = _server(port)
     log = io.StringIO()

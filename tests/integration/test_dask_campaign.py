@@ -14,8 +14,8 @@ import pandas as pd
 import psutil
 import pytest
 
+from dbc.busenv import free_port
 from plant.scenario import load_scenario
-from tools.session import free_port
 
 pytestmark = pytest.mark.slow
 PY = sys.executable

@@ -11,9 +11,10 @@ from pathlib import Path
 import pytest
 
 from dbc.bus import BUS_GIVE_UP_S
+from dbc.busenv import free_port, start_loopback_server
 from ecu.runtime import PLANT_GONE_EXIT_S
 from tools.fault_campaign import _trace_figures
-from tools.session import free_port, run_session
+from tools.session import run_session
 
 pytestmark = pytest.mark.slow
 
@@ -64,9 +65,7 @@ def test_a_killed_bus_server_is_reported_in_one_line_and_both_stop_non_zero_with
 
 def test_truth_survives_kill_9_of_the_plant_and_the_ecu_stops_when_it_is_gone(tmp_path):
     port = free_port()
-    server = subprocess.Popen([sys.executable, "-m", "dbc.loopback", "--port", str(port), "--idle-exit-s", "-1"],
-                              stdout=subprocess.PIPE, text=True)
-    assert "ready" in server.stdout.readline()
+    server = start_loopback_server(port)
     bus = f"loopback:{port}"
     ecu = subprocess.Popen([sys.executable, "-m", "ecu.cli", "run", "--bus", bus, "--summary", str(tmp_path / "ecu.json")],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -97,9 +96,7 @@ def test_truth_survives_kill_9_of_the_plant_and_the_ecu_stops_when_it_is_gone(tm
 
 def test_sigterm_after_a_bus_failure_still_writes_the_summary(tmp_path):
     port = free_port()
-    server = subprocess.Popen([sys.executable, "-m", "dbc.loopback", "--port", str(port), "--idle-exit-s", "-1"],
-                              stdout=subprocess.PIPE, text=True)
-    assert "ready" in server.stdout.readline()
+    server = start_loopback_server(port)
     plant = subprocess.Popen([sys.executable, "-m", "plant.cli", "run", "--bus", f"loopback:{port}", "--lockstep",
                               "--bus-give-up-s", "60"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
