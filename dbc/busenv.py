@@ -169,7 +169,7 @@ def start_loopback_server(port: int, idle_exit_s: float | None = None, detached:
     proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     ready, _, _ = select.select([proc.stdout], [], [], timeout_s)
     line = proc.stdout.readline() if ready else ""
-    if "ready" not in line:
+    if not line.startswith("loopback bus ready"):      # not `"ready" in line`: "Address already in use"
         proc.kill()
         proc.wait(5)
         raise BusSpecError(f"{problem}: {line.strip() or 'no ready line'}; try --bus loopback:<other port>")

@@ -162,3 +162,26 @@ def test_resilient_bus_reconnects_when_the_server_comes_back_and_gives_up_when_n
         _close(b)
         if server.poll() is None:
             server.kill()
+
+
+def test_a_loopback_server_that_cannot_listen_is_one_line_and_nothing_is_left_running():
+    import socket
+
+    from dbc.busenv import start_loopback_server
+    with socket.socket() as holder:                  # the port is taken by something else
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        port = holder.getsockname()[1]
+        with pytest.raises(BusSpecError, match=f"did not come up on 127.0.0.1:{port}.*cannot listen") as err:
+            start_loopback_server(port, timeout_s=20.0)
+    assert "\n" not in str(err.value) and "other port" in str(err.value)
+
+
+def test_auto_takes_vcan0_when_usable_or_brought_up_else_loopback_and_says_which(monkeypatch, capsys):
+    from dbc import busenv
+    monkeypatch.setattr(busenv, "socketcan_status", lambda channel: (False, "no SocketCAN here"))
+    assert busenv.resolve("loopback:7") == "loopback:7"                     # a concrete spec passes through
+    assert busenv.resolve("auto") == "loopback"
+    assert busenv.resolve("auto", bring_up=lambda channel: (True, f"{channel} brought up"), prefix="hil demo: ") == "socketcan:vcan0"
+    assert capsys.readouterr().err.splitlines() == ["bus auto -> loopback (no SocketCAN here)",
+                                                    "hil demo: bus auto -> socketcan:vcan0 (vcan0 brought up)"]
