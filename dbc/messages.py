@@ -261,16 +261,22 @@ class SampleAssembler:
         return {"complete": self.complete, "predicted": self.predicted, "voided": self.voided}
 
 
-def tolerant_state_assembler(period_s: float) -> SampleAssembler:
+def tolerant_state_assembler(period_s: float, wall_clock: bool = True) -> SampleAssembler:
     """Vehicle state from VEH_* frames, a lost frame predicted (predict_state_values) from one at
-    most MAX_PREDICT_SAMPLES periods older, received no longer than that plus one period ago."""
+    most MAX_PREDICT_SAMPLES periods older, received no longer than that plus one period ago.
+    wall_clock=False (lockstep): samples are told apart by their counters only, since in
+    lockstep a sample's frames may arrive any time apart on a loaded machine, and a sample
+    voided for that would never come again (the plant waits for its command)."""
     return SampleAssembler(STATE_MESSAGES, vehicle_state, trigger="VEH_WHEEL",
                            predict=lambda n, v, age, sample: predict_state_values(n, v, age, sample, period_s),
-                           max_age_s=(MAX_PREDICT_SAMPLES + 1) * period_s, period_s=period_s)
+                           max_age_s=(MAX_PREDICT_SAMPLES + 1) * period_s if wall_clock else None,
+                           period_s=period_s if wall_clock else None)
 
 
-def tolerant_command_assembler(period_s: float) -> SampleAssembler:
+def tolerant_command_assembler(period_s: float, wall_clock: bool = True) -> SampleAssembler:
     """Commands: the steer frame (it carries the cycle number) is required; a lost brake frame is
-    held from the previous cycle's (one cycle at most); the gate still checks the result."""
+    held from the previous cycle's (one cycle at most); the gate still checks the result.
+    wall_clock=False: lockstep, as tolerant_state_assembler."""
     return SampleAssembler(COMMAND_MESSAGES, command, trigger="ECU_STEER_CMD", required=("ECU_STEER_CMD",),
-                           max_age=1, max_age_s=1.5 * period_s, period_s=period_s)
+                           max_age=1, max_age_s=1.5 * period_s if wall_clock else None,
+                           period_s=period_s if wall_clock else None)

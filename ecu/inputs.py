@@ -14,13 +14,13 @@ from dbc.codec import Receiver, load_contract
 
 
 class InputMonitor:
-    def __init__(self, bus, clock=time.monotonic):
+    def __init__(self, bus, clock=time.monotonic, lockstep: bool = False):
         self.bus = bus
         self.clock = clock
         self.receiver = Receiver(accept=messages.STATE_MESSAGES + messages.SCENARIO_MESSAGES
                                  + (messages.PLANT_STATUS_MESSAGE,), clock=clock)
         period_s = load_contract().spec("VEH_TIME").cycle_time_s
-        self._states = messages.tolerant_state_assembler(period_s)
+        self._states = messages.tolerant_state_assembler(period_s, wall_clock=not lockstep)
         self._scenarios = messages.scenario_assembler()
         self._lock = threading.Lock()
         self._new_state = threading.Condition(self._lock)

@@ -86,7 +86,7 @@ class EcuRuntime:
         self.stale_s = stale_s * time_dilation
         self.late_start_s = LATE_START_S * time_dilation
         self.max_cycles = max_cycles
-        self.inputs = InputMonitor(bus)
+        self.inputs = InputMonitor(bus, lockstep=lockstep)
         self.packer = Packer()
         self.writer = FrameWriter(bus)          # the scheduler's and the solver thread's frames
         self.slot = OutputSlot(self.writer, self._command_frames)

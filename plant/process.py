@@ -48,7 +48,7 @@ class PlantProcess:
         self.silence = (silence_at_s, silence_at_s + silence_for_s) if silence_at_s is not None else None
         self.packer = Packer()
         self.receiver = Receiver(accept=messages.COMMAND_MESSAGES + messages.ECU_TELEMETRY_MESSAGES)
-        self.commands = messages.tolerant_command_assembler(ECU_CYCLE_S)
+        self.commands = messages.tolerant_command_assembler(ECU_CYCLE_S, wall_clock=not lockstep)
         self.gate = SafetyGate()
         self.truth = None
         if truth_path:

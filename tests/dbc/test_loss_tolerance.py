@@ -109,3 +109,20 @@ def test_a_late_frame_of_the_previous_sample_does_not_open_a_new_one():
         if state is not None:
             got.append(state.plant_step)
     assert got == [0, 10, 20]
+
+
+def test_in_lockstep_a_sample_whose_frames_arrive_far_apart_is_still_one_sample():
+    """On a loaded machine the six frames of a lockstep sample have arrived 50 ms apart; the
+    wall-clock window took that for 16 lost samples and voided it, and the run stalled (the
+    plant waits for a command for that very sample). Lockstep tells samples apart by counter."""
+    for wall_clock, expected in ((True, []), (False, [0, 10, 20])):
+        asm = messages.tolerant_state_assembler(PERIOD, wall_clock=wall_clock)
+        out = []
+        for k, frames in enumerate(_samples(3)):
+            for i, frame in enumerate(frames):
+                now = k * 1.0 + (0.05 if i else 0.0)          # the first frame, then the rest 50 ms later
+                state = asm.feed(*Receiver().feed(frame, now=0.0), now=now)
+                if state is not None:
+                    out.append(state.plant_step)
+        assert out == expected, wall_clock
+    assert asm.stats()["voided"] == 0
