@@ -135,7 +135,7 @@ def _terminate(signum, frame):
 
 def serve(port: int = DEFAULT_PORT, idle_exit_s: float | None = 5.0, channel: str = "hil", token: str | None = None,
           log_path: str | None = None) -> int:
-    from dbc.process import RT_PRIORITY_BUS, set_fifo
+    from dbc.realtime import RT_PRIORITY_BUS, set_fifo
     sched = set_fifo(RT_PRIORITY_BUS)
     logging.getLogger("can_remote").setLevel(logging.WARNING)
     logging.getLogger("can").setLevel(logging.WARNING)

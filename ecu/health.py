@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from dbc.limits import ECU_CYCLE_S
-from dbc.process import rss_bytes, socket_queue_bytes
+from dbc.realtime import rss_bytes, socket_queue_bytes
 
 WINDOW_S = 60.0              # one row per minute of the ECU's clock (simulation time in lockstep)
 MAX_WINDOWS = 24 * 60        # a day of rows; later minutes are counted in `dropped_windows`

@@ -19,12 +19,13 @@ import time
 
 from dbc import integrity, messages, secoc
 from dbc.codec import Receiver, load_contract
+from dbc.process import FixedLog
 
 SNAPSHOT_LOG = 4096          # snapshots kept in the log of the stop summary (40 s of 10 ms samples)
 
 
 class InputMonitor:
-    def __init__(self, bus, clock=time.monotonic):
+    def __init__(self, bus, clock=time.monotonic, lockstep: bool = False):
         self.bus = bus
         self.clock = clock
         self.receiver = Receiver(accept=messages.STATE_MESSAGES + messages.SCENARIO_MESSAGES
@@ -33,9 +34,9 @@ class InputMonitor:
         # SecOC profile on: only frames of verified samples reach the receiver (and so the NMPC);
         # an unauthenticated or stale sample is a missing one (fallback / FAULT as for a lost sample)
         self.secure = secoc.process_input((messages.STATE_AUTH, messages.SCENARIO_AUTH, messages.PLANT_STATUS_AUTH))
-        self.snapshot_log = []       # [monotonic rx time, plant_step, x, y] of the snapshots taken (hil attack), bounded
+        self.snapshot_log = FixedLog(SNAPSHOT_LOG, 4)   # [monotonic rx time, plant_step, x, y] of the snapshots taken (hil attack), bounded
         period_s = load_contract().spec("VEH_TIME").cycle_time_s
-        self._states = messages.tolerant_state_assembler(period_s)
+        self._states = messages.tolerant_state_assembler(period_s, wall_clock=not lockstep)
         self._scenarios = messages.scenario_assembler()
         self.plausibility = integrity.PlausibilityFilter()
         self._lock = threading.Lock()
@@ -99,8 +100,7 @@ class InputMonitor:
                 self.state, self.state_rx_s = state, now
                 self.snapshots += 1
                 self._new_state.notify_all()
-            if len(self.snapshot_log) < SNAPSHOT_LOG:
-                self.snapshot_log.append([round(now, 6), state.plant_step, state.x_m, state.y_m])
+            self.snapshot_log.append([round(now, 6), state.plant_step, state.x_m, state.y_m])
             return
         scenario = self._scenarios.feed(name, values, counter)
         if scenario is not None:
@@ -136,7 +136,7 @@ class InputMonitor:
     def assembly_stats(self) -> dict:
         """The sample assembler's counts; with the SecOC profile its verification counts; the snapshot log."""
         return {**self._states.stats(), **self.plausibility.stats(),
-                "secoc": self.secure.stats() if self.secure is not None else None, "snapshot_log": self.snapshot_log}
+                "secoc": self.secure.stats() if self.secure is not None else None, "snapshot_log": self.snapshot_log.tolist()}
 
     @property
     def rejected_frames(self) -> int:

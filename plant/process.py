@@ -21,7 +21,8 @@ from collections import deque
 from dbc import messages, secoc
 from dbc.codec import Packer, Receiver
 from dbc.limits import ECU_CYCLE_S
-from dbc.process import RT_PRIORITY_PLANT, drop_realtime, emit_summary, rss_bytes, set_fifo, stop_on_signals
+from dbc.process import FixedLog, emit_summary, stop_on_signals
+from dbc.realtime import RT_PRIORITY_PLANT, drop_realtime, rss_bytes, set_fifo
 from plant.gate import SafetyGate
 
 TICK_S = 0.002                       # real-time loop period: two 1 kHz steps per wake-up
@@ -53,7 +54,7 @@ class PlantProcess:
         self.receiver = Receiver(accept=messages.COMMAND_MESSAGES + messages.ECU_TELEMETRY_MESSAGES + (messages.COMMAND_AUTH,))
         # SecOC profile on: commands reach the assembler (and the gate) only from verified samples
         self.secure = secoc.process_input((messages.COMMAND_AUTH,))
-        self.commands = messages.tolerant_command_assembler(ECU_CYCLE_S)
+        self.commands = messages.tolerant_command_assembler(ECU_CYCLE_S, wall_clock=not lockstep)
         self.gate = SafetyGate()
         self.truth = None
         if truth_path:
@@ -73,8 +74,8 @@ class PlantProcess:
         self.send_errors = 0
         self.sched = "SCHED_OTHER (lockstep: not real time)"
         self.ecu_mode = None          # latest ecu_mode from ECU_STATUS
-        self.accept_log = []          # [monotonic reception time, ecu_cycle, ecu_mode of that cycle] of accepted commands
-        self.applied_log = []         # [monotonic reception time, ecu_cycle, angle, 4 torques] of accepted commands (hil attack)
+        self.accept_log = FixedLog(ACCEPT_LOG, 3)   # [monotonic reception time, ecu_cycle, ecu_mode of that cycle] of accepted commands
+        self.applied_log = FixedLog(ACCEPT_LOG, 7)  # [monotonic reception time, ecu_cycle, angle, 4 torques] of accepted commands (hil attack)
         self.t0_monotonic = None      # monotonic time of model time 0 (real time)
         self._modes = {}              # ecu_cycle -> ecu_mode of the latest status frames
         self._last_truth_flush = time.monotonic()
@@ -112,9 +113,9 @@ class PlantProcess:
             self._modes[cycle] = self.ecu_mode
             if len(self._modes) > 16:
                 self._modes.pop(next(iter(self._modes)))
-            log = self.accept_log
-            if log and log[-1][1] == cycle and log[-1][2] is None:
-                log[-1][2] = self.ecu_mode          # the status frame follows its cycle's command
+            row = self.accept_log.last_row()
+            if row is not None and row[1] == cycle and row[2] != row[2]:     # NaN: its mode not yet known
+                row[2] = self.ecu_mode          # the status frame follows its cycle's command
         command = self.commands.feed(name, values, counter, now)
         if command is not None:
             with self._inbox_ready:
@@ -334,7 +335,7 @@ class PlantProcess:
                 "plant_state": self.plant_state, "send_errors": self.send_errors,
                 "gate": self.gate.stats(), "rx": self.receiver.stats(), "commands": self.commands.stats(),
                 "sched": self.sched, "error": self.error, "t0_monotonic": self.t0_monotonic,
-                "gate_accepts": self.accept_log, "gate_applied": self.applied_log,
+                "gate_accepts": self.accept_log.tolist(), "gate_applied": self.applied_log.tolist(),
                 "secoc": self.secure.stats() if self.secure is not None else None, "truth_rows": self.truth.rows_written if self.truth else None,
                 "bus": self.bus.status() if hasattr(self.bus, "status") else None}
 

@@ -242,7 +242,7 @@ def _wait_for_live_run(spec: str, start_s: float, timeout_s: float = 60.0) -> No
 
 def main(argv=None) -> int:
     from dbc import secoc
-    from dbc.bus import parse
+    from dbc.busenv import parse_spec
     parser = argparse.ArgumentParser(prog="python -m tools.attacker", description=__doc__.splitlines()[0])
     parser.add_argument("--case", required=True, choices=CASES)
     parser.add_argument("--bus", required=True)
@@ -258,7 +258,7 @@ def main(argv=None) -> int:
     if args.case.startswith("join_"):
         _wait_for_live_run(args.bus, args.start_s)
         t = time.monotonic()
-        summary.update(join_attempt(args.case, parse(args.bus)["_port"]))
+        summary.update(join_attempt(args.case, parse_spec(args.bus).port))
         summary.update(injected=1, window=[t, t])
     else:
         from dbc.bus import open_bus

@@ -53,7 +53,7 @@ def record(bus_spec: str, path: str, duration_s: float | None = None, ready=None
                     next_flush += FLUSH_S
     finally:
         bus.shutdown()
-    from dbc.process import rss_bytes
+    from dbc.realtime import rss_bytes
     print(f"recorded {count} frames to {path} (recorder RSS {rss_bytes() / 2 ** 20:.1f} MB)", file=sys.stderr, flush=True)
     return count
 

@@ -121,3 +121,21 @@ def test_a_sample_whose_frames_a_stall_spread_out_is_built_once_not_voided():
     assert [s is not None for s in built] == [False] * 5 + [True] and asm.voided == 0 and asm.complete == 1
     built = [asm.feed(*rx.feed(f, now=0.2 + t), 0.2 + t) for f, t in zip(second, times)]
     assert sum(s is not None for s in built) == 1 and asm.voided == 0 and asm.complete == 2
+
+
+def test_in_lockstep_a_sample_whose_frames_arrive_far_apart_is_still_one_sample():
+    """On a loaded machine the six frames of a lockstep sample have arrived 50 ms apart; the
+    wall-clock window took that for 16 lost samples and voided it, and the run stalled (the
+    plant waits for a command for that very sample). Lockstep tells samples apart by counter; in
+    real time the stall rule (STALL_PERIODS) keeps such a sample open until its trigger comes."""
+    for wall_clock, expected in ((True, [0, 10, 20]), (False, [0, 10, 20])):
+        asm = messages.tolerant_state_assembler(PERIOD, wall_clock=wall_clock)
+        out = []
+        for k, frames in enumerate(_samples(3)):
+            for i, frame in enumerate(frames):
+                now = k * 1.0 + (0.05 if i else 0.0)          # the first frame, then the rest 50 ms later
+                state = asm.feed(*Receiver().feed(frame, now=0.0), now=now)
+                if state is not None:
+                    out.append(state.plant_step)
+        assert out == expected, wall_clock
+    assert asm.stats()["voided"] == 0

@@ -9,7 +9,8 @@ import sys
 import time
 
 from dbc import loopback
-from dbc.bus import open_bus, parse
+from dbc.bus import open_bus
+from dbc.busenv import parse_spec
 from dbc.codec import Packer, load_contract
 
 
@@ -20,7 +21,7 @@ def main() -> int:
     ap.add_argument("--for-s", type=float, default=0.6)
     ap.add_argument("--timeout-s", type=float, default=90.0)
     args = ap.parse_args()
-    port = parse(args.bus)["_port"]
+    port = parse_spec(args.bus).port
     deadline = time.monotonic() + args.timeout_s
     while not loopback.is_listening(port) and time.monotonic() < deadline:
         time.sleep(0.05)
