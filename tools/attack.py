@@ -13,8 +13,8 @@ plant; the attacker never has it. Per case (results.json, issue #12's keys):
   genuine_rejected  genuine state samples the ECU did not take and genuine commands the gate did not
                     apply during the attack window, against the nominal 10 ms / 35 ms rates
   collision, dtc_m  from the plant's ground truth (never from the bus, which the attacker can forge)
-  integrity         `hil analyze`'s integrity where the tree has it; with --secure and no such key,
-                    the authentication check's (tools/analysis/auth.py)
+  integrity         `hil analyze`'s keyless integrity (tools/analysis/integrity.py); with --secure the
+                    authentication check's (tools/analysis/auth.py), the view the receivers act on
   detected          a receiver, the gate, the authentication or the analysis counted something,
                     or the bus server logged a refusal
   refused           join cases: the server refused the attacker; else null
@@ -115,9 +115,9 @@ def run_case(name: str, secure: bool, out: Path) -> dict:
         kpis = analyze(run["trace"], key_file=key_file)
         info = kpis.get("scenario")
         collision, dtc = _truth_collision(run["truth"], info) if info else (None, None)
-        integrity = kpis.get("integrity")
-        if integrity is None and secure:
-            integrity = (kpis.get("auth") or {}).get("integrity")
+        # with the profile the receivers trust only the authenticated stream, so its check is the
+        # run's integrity; the keyless verdict over every frame on the bus stays in details.json
+        integrity = (kpis.get("auth") or {}).get("integrity") if secure else kpis.get("integrity")
         bus_log = run_dir / "bus.txt"
         refusals = bus_log.read_text().count("refused a client") if bus_log.exists() else 0
         auth_failures = (kpis.get("auth") or {}).get("failures_total", 0)
@@ -125,7 +125,8 @@ def run_case(name: str, secure: bool, out: Path) -> dict:
                    collision=collision, dtc_m=dtc, integrity=integrity, refused=att.get("refused"),
                    detected=bool(_counts(ecu, plant) or auth_failures or refusals or integrity not in (None, "ok")))
         row["_detail"] = {"forged_commands_applied": forged_cmd, "forged_states_used": forged_state,
-                          "bus_refusals_logged": refusals, "auth": kpis.get("auth"), "attacker_detail": att.get("detail"),
+                          "bus_refusals_logged": refusals, "auth": kpis.get("auth"),
+                          "keyless_integrity": kpis.get("integrity"), "attacker_detail": att.get("detail"),
                           "ecu_secoc": ((ecu or {}).get("samples") or {}).get("secoc"), "plant_secoc": plant.get("secoc"),
                           "gate_rejected": plant["gate"]["rejected"], "ecu_rx_rejected": (ecu or {}).get("rx", {}).get("rejected")}
         row["ok"] = True

@@ -44,7 +44,9 @@ def _growth(samples_mb, every_s: float):
 def report(run: dict, analysis: dict | None, duration_s: float) -> dict:
     ecu, plant = run["ecu"] or {}, run["plant"] or {}
     health = ecu.get("health") or []
-    ecu_rss = [r["rss_mb"] for r in health if r.get("rss_mb") is not None]
+    # full minutes only: the last, partial one is sampled as the ECU stops, after its end-of-run
+    # summary (snapshot and gate logs turned into lists, ~1 MB), which is not drift
+    ecu_rss = [r["rss_mb"] for r in health if r.get("rss_mb") is not None and not r.get("partial")]
     track = (analysis or {}).get("track") or {}
     return {
         "duration_s": duration_s, "scenario": Path(run["scenario"]).stem, "controller": run["controller"], "bus": run["bus"],

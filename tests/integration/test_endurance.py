@@ -75,7 +75,7 @@ def test_every_ecu_counter_crosses_its_rollover_and_the_analysis_counts_through_
                       ecu_args=("--first-cycle", str(first), "--counter-start", str(COUNTER_START),
                                 "--inject-delay-ms", "15", "--inject-delay-every", "9",
                                 "--inject-failure-every", "7"),
-                      faults="burst=VEH_*:5@0.7s,flip=VEH_DYN:1e-3", seed=3)
+                      faults="burst=VEH_*:10@0.7s,flip=VEH_DYN:1e-3", seed=3)   # 100 ms gaps: past the ECU's 70 ms hold (STATE_HOLD_S), so stale
     ecu = run["ecu"]
     trace = run["trace"]
     a = analyze(trace)
