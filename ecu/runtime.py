@@ -1,6 +1,6 @@
 """`ecu run`: the NMPC as an ECU runs it, on the bus, in a strict 35 ms cycle (docs/timing.md).
 
-One cycle k in real time (RealTimeRunner.cycle), tick_k = t0 + k * 35 ms on CLOCK_MONOTONIC:
+One cycle k in real time (ecu/runners.py RealTimeRunner.cycle), tick_k = t0 + k * 35 ms on CLOCK_MONOTONIC:
 
   tick - 4.5 ms  ahead     prefetch: x_0, p and the linearisation on the   RealTimeRunner.ahead, ecu/worker.py,
                            latest snapshot; from tick - 2 ms speculate:    ecu/controller.py (prefetch, speculate)
@@ -20,7 +20,7 @@ One cycle k in real time (RealTimeRunner.cycle), tick_k = t0 + k * 35 ms on CLOC
                  counters  Counters, History, ECU_STATUS, ECU_COUNTERS,    ecu/telemetry.py, EcuRuntime.gc_in_slack
                            ECU_TIMING, ECU_REF; then GC in the slack
 
-Lockstep (LockstepRunner): the tick is a new plant sample, with its simulation time; the
+Lockstep (ecu/runners.py LockstepRunner): the tick is a new plant sample, with its simulation time; the
 solve runs in the scheduler thread (deterministic), no deadline, input age or overrun is
 judged, and the command leaves as soon as it is ready. Both runners share EcuRuntime.step,
 everything from the snapshot to the counters.
@@ -48,7 +48,7 @@ from ecu import telemetry
 from ecu.health import HealthSeries
 from ecu.inputs import InputMonitor
 from ecu.output import FrameWriter, OutputSlot
-from ecu.scheduler import CycleClock, sleep_until
+from ecu.runners import LockstepRunner, RealTimeRunner
 from ecu.worker import Injection, Outcome, SolverWorker
 
 SEND_DEADLINE_S = 0.010          # a new solution must be ready 10 ms after the tick, else fallback
@@ -67,7 +67,6 @@ LATE_START_S = 0.001             # a wake-up later than this after the tick is a
 FAULT_BRAKE_RELEASE_NMPS = GATE_BRAKE_RELEASE_NMPS
 GC_SLACK_S = 0.020               # young-generation collection only with this much slack left in the cycle
 GC_EVERY_CYCLES = 20
-LOCKSTEP_IDLE_EXIT_S = 10.0      # lockstep: stop when the plant has been silent this long
 PLANT_GONE_EXIT_S = 5.0          # real time: stop (summary, rc 1) when the plant has been silent this long (model s)
 RSS_EVERY_CYCLES = 250           # resident-memory sample for the summary (memory must not grow)
 MODE_CHANGES_KEPT = 4096         # mode changes and RSS samples kept for the summary (bounded over any run length)
@@ -340,121 +339,3 @@ class EcuRuntime:
             gc.enable()
         self.rss.append(realtime.rss_bytes())
         return telemetry.summary(self, time.monotonic() - t_wall, time.process_time() - t_cpu)
-
-
-class RealTimeRunner:
-    """Cycles on the wall clock: cycle k begins with the work ahead of its tick."""
-    judges_time = True               # input age, overruns, send slot and deadline, a silent plant
-
-    def __init__(self, ecu: EcuRuntime):
-        self.ecu = ecu
-
-    def run(self):
-        ecu = self.ecu
-        clock = CycleClock(ecu.period_s)
-        clock.start()
-        while ecu.running() and self.cycle(clock):
-            pass
-
-    def cycle(self, clock: CycleClock) -> bool:
-        """One cycle from 4.5 ms before its tick to its counters; False when the run ends."""
-        ecu = self.ecu
-        self.ahead(clock.t0 + clock.k * ecu.period_s)
-        tick = clock.wait_next()
-        if ecu.plant_ended():        # before the cycle: one after the plant's end would only see stale inputs
-            return False
-        ecu.counters.skipped_slots += tick.skipped
-        ecu.step(tick.k, tick.tick_s, tick.lateness_s)
-        if ecu.check_stop(tick.tick_s):
-            return False
-        ecu.gc_in_slack(tick.k, clock.t0 + clock.k * ecu.period_s)
-        return True
-
-    def ahead(self, tick_s: float):
-        """Before the tick: the preparation phase on the latest snapshot, then the speculative
-        feedback (Controller.prefetch, Controller.speculate)."""
-        ecu = self.ecu
-        if ecu.prefetch_lead_s <= 0:
-            return
-        sleep_until(tick_s - ecu.prefetch_lead_s)
-        state, _, scenario = ecu.inputs.latest()
-        if state is not None and scenario is not None and not ecu.need_reset:
-            ecu.worker.prefetch(state, scenario, ecu.rate_start(state, False), warm_qp=ecu.speculate_lead_s <= 0)
-        if ecu.speculate_lead_s > 0:
-            sleep_until(tick_s - ecu.speculate_lead_s)
-            self.speculate_until(tick_s - ecu.respeculate_stop_s)
-
-    def speculate_until(self, stop_s: float):
-        """The feedback phase ahead of the tick on the latest snapshot, and again on each newer
-        one that comes in before `stop_s`: it then starts when the data is there rather than at
-        the tick, and the tick keeps its answer (Controller.speculate). Measured with `hil
-        timing-bench`, 10 interleaved runs each: with the re-runs 10/10 runs met both p99
-        targets (the tick kept 86 % of the answers, median), without them 8/10 and 7/10 (88 %,
-        but 48 % in the worst run)."""
-        ecu = self.ecu
-        seen = ecu.inputs.snapshots
-        state, _, scenario = ecu.inputs.latest()
-        while True:
-            if state is not None and scenario is not None and not ecu.need_reset:
-                ecu.worker.speculate(state, scenario, ecu.rate_start(state, False))
-            remaining = stop_s - time.monotonic()
-            if remaining <= 0:
-                return
-            state, seen, scenario = ecu.inputs.wait_new_state(seen, remaining)
-            if state is None:
-                return
-
-    def solve(self, k: int, tick_s: float, job) -> Outcome | None:
-        """The feedback in the solver thread, which sends a feasible command itself through the
-        output slot; waited for until the send deadline, then the slot closes: from then on only
-        the fallback. None: no outcome in time (a deadline miss)."""
-        ecu = self.ecu
-        ecu.slot.open(k, tick_s + ecu.send_slot_s)
-        outcome = ecu.worker.wait(k, tick_s + ecu.send_deadline_s) if ecu.worker.post(k, *job) else None
-        if ecu.slot.close(k) and outcome is None:
-            # sent just as the deadline came: the plan follows within microseconds
-            outcome = ecu.worker.wait(k, tick_s + ecu.period_s - ecu.prefetch_lead_s)
-        return outcome
-
-    def send_slot_at(self, tick_s: float) -> float:
-        return tick_s + self.ecu.send_slot_s
-
-
-class LockstepRunner:
-    """A cycle per new plant sample, with the plant's simulation time as the tick; the solve runs
-    in this thread, so a run is deterministic."""
-    judges_time = False
-
-    def __init__(self, ecu: EcuRuntime):
-        self.ecu = ecu
-
-    def run(self):
-        """A re-announced sample (same plant_step, sent while the plant waits for its first
-        command) is used only while no command has gone out for it."""
-        ecu = self.ecu
-        seen, commanded_step, k = 0, None, 0
-        idle_since = time.monotonic()
-        while ecu.running():
-            state, seen, _ = ecu.inputs.wait_new_state(seen, 0.5)
-            if state is not None and (commanded_step is None or state.plant_step > commanded_step):
-                idle_since = time.monotonic()
-                ecu.step(k, state.sim_time_s, 0.0)
-                if ecu.had_valid_inputs:
-                    # k counts the commanded samples: an INIT cycle (a sample that came before the
-                    # scenario, when the ECU joined after the plant's first announcement) does not
-                    # shift the cycle numbers, so the commands are the same whoever started first
-                    commanded_step = state.plant_step
-                    k += 1
-                ecu.gc_in_slack(k, float("inf"))
-            # after the cycle: the plant's last sample is answered even when its ENDED is already
-            # here (the trace of a lockstep run does not depend on which frame arrived first)
-            if ecu.check_stop(time.monotonic()):
-                break
-            if state is None and ecu.had_valid_inputs and time.monotonic() - idle_since > LOCKSTEP_IDLE_EXIT_S:
-                break
-
-    def solve(self, k: int, tick_s: float, job) -> Outcome:
-        return self.ecu.worker.solve_now(k, *job)
-
-    def send_slot_at(self, tick_s: float) -> None:
-        return None                  # at once

@@ -106,7 +106,8 @@ def test_speculation_reruns_on_each_snapshot_that_comes_in_before_the_stop(monke
 
     import numpy as np
 
-    from ecu.runtime import EcuRuntime, RealTimeRunner
+    from ecu.runners import RealTimeRunner
+    from ecu.runtime import EcuRuntime
 
     class Inputs:
         def __init__(self, arrivals):

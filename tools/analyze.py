@@ -61,6 +61,17 @@ def _clean(v):
     return v
 
 
+def _signal_kpis(result: dict, st, decoded) -> None:
+    """The KPIs of the state signals alone (no reference needed): a_y, sideslip and its rate, and the
+    constraint checks; for traces whose control KPIs come another way (a track) or not at all."""
+    beta = kpi.sideslip(st["vx_mps"], st["vy_mps"])
+    beta_rate = kpi.rate(st["t"], beta)
+    result["ay_max_mps2"] = float(np.max(np.abs(st["ay_mps2"])))
+    result["beta_max_deg"] = float(np.max(np.abs(beta))) * 180 / math.pi
+    result["beta_rate_max_degps"] = float(np.max(np.abs(beta_rate))) * 180 / math.pi
+    result["control"] = {"constraints": constraint_checks(st, decoded, beta, beta_rate)}
+
+
 def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s: float = WARMUP_S_DEFAULT,
             ecu_summary_path=None, key_file=None) -> dict:
     """Analyse one trace. Returns a JSON-ready dict (see DEFINITIONS for every KPI).
@@ -131,12 +142,7 @@ def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s
         notes.append(f"a track of {track['segments']} local frames: control KPIs per manoeuvre (under 'track'); "
                      "dtc_m is the smallest, overshoot_pct the largest, collision any")
         notes.extend(track["notes"])
-        beta = kpi.sideslip(st["vx_mps"], st["vy_mps"])
-        beta_rate = kpi.rate(st["t"], beta)
-        result["ay_max_mps2"] = float(np.max(np.abs(st["ay_mps2"])))
-        result["beta_max_deg"] = float(np.max(np.abs(beta))) * 180 / math.pi
-        result["beta_rate_max_degps"] = float(np.max(np.abs(beta_rate))) * 180 / math.pi
-        result["control"] = {"constraints": constraint_checks(st, decoded, beta, beta_rate)}
+        _signal_kpis(result, st, decoded)
         result["dtc_m"] = track["dtc_m"]["min"]
         result["collision"] = track["collisions"] > 0
         result["overshoot_pct"] = track["overshoot_pct"]["max"]
@@ -144,12 +150,7 @@ def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s
     elif info is None:
         notes.append("no complete SCN_INFO/SCN_REF/SCN_LEAD/SCN_BRAKE announcement in the trace: the control KPIs "
                      "(reference, DTC, step response) need the SCN frames; timing and signal KPIs only")
-        beta = kpi.sideslip(st["vx_mps"], st["vy_mps"])
-        beta_rate = kpi.rate(st["t"], beta)
-        result["ay_max_mps2"] = float(np.max(np.abs(st["ay_mps2"])))
-        result["beta_max_deg"] = float(np.max(np.abs(beta))) * 180 / math.pi
-        result["beta_rate_max_degps"] = float(np.max(np.abs(beta_rate))) * 180 / math.pi
-        result["control"] = {"constraints": constraint_checks(st, decoded, beta, beta_rate)}
+        _signal_kpis(result, st, decoded)
     else:
         ctrl = control(decoded, info, truth, st)
         for key in CONTROL_KEYS:

@@ -33,6 +33,7 @@ from tqdm import tqdm
 
 from dbc.limits import ECU_CYCLE_S
 from tools.attacker import CASES
+from tools.columns import columns
 
 SCENARIO, CONTROLLER = "nominal", "planar"
 ATTACK_START_S, ATTACK_DURATION_S = 0.5, 5.0     # after the scenario's start (trigger at 1 s, lane change to ~4 s)
@@ -139,19 +140,9 @@ def run_case(name: str, secure: bool, out: Path) -> dict:
     return row
 
 
-def _fmt(value) -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, float):
-        return f"{value:.3f}"
-    return str(value)
-
-
 def table(rows: list[dict]) -> str:
     cols = [k for k in KEYS if k != "error"]
-    widths = {c: max(len(c), *(len(_fmt(r[c])) for r in rows)) for c in cols}
-    lines = ["  ".join(c.ljust(widths[c]) for c in cols)]
-    lines += ["  ".join(_fmt(r[c]).ljust(widths[c]) for c in cols) for r in rows]
+    lines = columns(rows, cols)
     lines += [f"{r['name']}: {r['error']}" for r in rows if r["error"]]
     return "\n".join(lines)
 

@@ -26,6 +26,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from dbc.limits import ECU_CYCLE_S
+from tools.columns import columns
 
 SCENARIO, CONTROLLER = "nominal", "planar"
 FAULT_AT_S = 2.0
@@ -202,19 +203,9 @@ def checks(rows: dict) -> list[tuple[str, bool | None, str]]:
     return out
 
 
-def _fmt(value) -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, float):
-        return f"{value:.3f}"
-    return str(value)
-
-
 def table(rows: list[dict]) -> str:
     cols = [k for k in KEYS if k not in ("fault", "error")]
-    widths = {c: max(len(c), *(len(_fmt(r[c])) for r in rows)) for c in cols}
-    lines = ["  ".join(c.ljust(widths[c]) for c in cols)]
-    lines += ["  ".join(_fmt(r[c]).ljust(widths[c]) for c in cols) for r in rows]
+    lines = columns(rows, cols)
     lines += [""] + [f"{r['name']}: {r['fault']}" + (f"  [{r['error']}]" if r["error"] else "") for r in rows]
     return "\n".join(lines)
 

@@ -12,103 +12,14 @@ run["scenario"] when it is a dict, else run["scenario_info"]); only when those a
 
 import json
 import math
-import re
 from datetime import UTC, datetime
 from pathlib import Path
 
 from tools import paper
+from tools.report_placement import close_to, controller_of, is_ok, pick_run, placement, scenario_name
 
 REQUIRED_KEYS = ("set", "scenario", "controller", "collision", "dtc_m", "overshoot_pct", "deadline_misses",
                  "solve_ms_p99", "ok")
-SET_NAMES = {1: "1", 2: "2", 3: "3", 4: "4", 5: "prebrake"}
-_CONTROLLER_ALIASES = {"planar": "planar", "nmpc": "planar", "integrated": "planar", "planar-nmpc": "planar",
-                       "nl-bicycle": "nl-bicycle", "nl_bicycle": "nl-bicycle", "nonlinear-bicycle": "nl-bicycle",
-                       "nlbicycle": "nl-bicycle", "lin-bicycle": "lin-bicycle", "lin_bicycle": "lin-bicycle",
-                       "linear": "lin-bicycle", "linear-mpc": "lin-bicycle", "lmpc": "lin-bicycle"}
-
-
-# ---------------------------------------------------------------------------------------------
-# placing runs
-
-def controller_of(run: dict) -> str:
-    name = str(run.get("controller") or "?").strip().lower()
-    return _CONTROLLER_ALIASES.get(name, name)
-
-
-def scenario_name(run: dict) -> str:
-    sc = run.get("scenario")
-    if isinstance(sc, str):
-        return sc
-    return str(run.get("scenario_name") or run.get("name") or (sc or {}).get("scenario_id", "?"))
-
-
-def _scenario_info(run: dict) -> dict | None:
-    for key in ("scenario", "scenario_info", "info"):
-        v = run.get(key)
-        if isinstance(v, dict) and "set_id" in v:
-            return v
-    return None
-
-
-def _num(text: str) -> float:
-    """Name digits: '075' -> 75, '05' -> 0.5 for mu/C2 style, '0.5' -> 0.5."""
-    return float(text)
-
-
-def placement(run: dict) -> dict:
-    """{set, speed_kmh, mu, wind_kmh, c2} of a run (None where unknown)."""
-    p = {"set": None, "speed_kmh": None, "mu": None, "wind_kmh": None, "c2": None}
-    info = _scenario_info(run)
-    if info:
-        sid = int(info.get("set_id") or 0)
-        p["set"] = SET_NAMES.get(sid, "other")
-        if info.get("speed_set_mps") is not None:
-            p["speed_kmh"] = round(float(info["speed_set_mps"]) * 3.6, 1)
-        if info.get("mu_nominal") is not None:
-            p["mu"] = round(float(info["mu_nominal"]), 3)
-        if info.get("wind_speed_mps") is not None:
-            p["wind_kmh"] = round(float(info["wind_speed_mps"]) * 3.6, 1)
-        if info.get("c2_mps2") is not None:
-            p["c2"] = round(float(info["c2_mps2"]), 3)
-        if p["set"] == "other" and scenario_name(run).lower().startswith("nominal"):
-            p["set"] = "nominal"
-        return p
-    name = scenario_name(run).lower()
-    raw_set = str(run.get("set") or "").lower().replace("set", "").strip()
-    if m := re.match(r"set1_v(\d+(?:\.\d+)?)", name):
-        p.update(set="1", speed_kmh=_num(m.group(1)), mu=0.9)
-    elif m := re.match(r"set2_mu(\d+(?:\.\d+)?)", name):
-        g = m.group(1)
-        p.update(set="2", mu=float(g) if "." in g else int(g) / 10.0, speed_kmh=80.0)
-    elif m := re.match(r"set3_w(\d+(?:\.\d+)?)", name):
-        p.update(set="3", wind_kmh=_num(m.group(1)), speed_kmh=90.0, mu=0.9)
-    elif m := re.match(r"set4_c2_?(\d+(?:\.\d+)?)", name):
-        g = m.group(1)
-        p.update(set="4", c2=float(g) if "." in g else int(g) / 10.0, speed_kmh=90.0, mu=0.9)
-    elif "prebrake" in name or raw_set == "prebrake" or raw_set == "5":
-        p.update(set="prebrake", speed_kmh=90.0, mu=0.9)
-    elif name.startswith("nominal"):
-        p.update(set="nominal", speed_kmh=90.0, mu=0.9, wind_kmh=0.0, c2=5.0)
-    elif raw_set in ("1", "2", "3", "4"):
-        p["set"] = raw_set
-    return p
-
-
-def _close(a, b, tol=1e-3):
-    return a is not None and b is not None and abs(float(a) - float(b)) <= tol
-
-
-def _is_ok(run: dict) -> bool:
-    return bool(run.get("ok", "error" not in run))
-
-
-def _pick(runs, controller, pred):
-    """Last matching run (ok ones win over failed ones)."""
-    match = [r for r in runs if controller_of(r) == controller and pred(placement(r))]
-    ok = [r for r in match if _is_ok(r)]
-    return (ok or match or [None])[-1]
-
-
 # ---------------------------------------------------------------------------------------------
 # formatting
 
@@ -127,7 +38,7 @@ def _f(v, nd=2):
 def _cell(run, key, nd=2):
     if run is None:
         return "–"
-    if not _is_ok(run):
+    if not is_ok(run):
         return "failed"
     v = run.get(key)
     s = _f(v, nd)
@@ -152,7 +63,7 @@ def _table(header, rows):
 
 
 def _value(run, key):
-    if run is None or not _is_ok(run):
+    if run is None or not is_ok(run):
         return None
     v = run.get(key)
     try:
@@ -180,10 +91,10 @@ def _clean(v):
 
 def _nominal_run(runs, controller):
     for pred in (lambda p: p["set"] == "nominal",
-                 lambda p: p["set"] == "3" and _close(p["wind_kmh"], 0.0, 0.5),
-                 lambda p: p["set"] == "4" and _close(p["c2"], 5.0),
-                 lambda p: p["set"] == "1" and _close(p["speed_kmh"], 90.0, 0.5)):
-        r = _pick(runs, controller, pred)
+                 lambda p: p["set"] == "3" and close_to(p["wind_kmh"], 0.0, 0.5),
+                 lambda p: p["set"] == "4" and close_to(p["c2"], 5.0),
+                 lambda p: p["set"] == "1" and close_to(p["speed_kmh"], 90.0, 0.5)):
+        r = pick_run(runs, controller, pred)
         if r is not None:
             return r
     return None
@@ -197,7 +108,7 @@ def _section_nominal(runs):
     for c in paper.CONTROLLERS:
         r = _nominal_run(runs, c)
         p = paper.NOMINAL[c]
-        if r is not None and not _is_ok(r):
+        if r is not None and not is_ok(r):
             rows.append([paper.CONTROLLER_LABELS[c], "failed", "failed", "failed", scenario_name(r)])
             continue
         rows.append([paper.CONTROLLER_LABELS[c], _vs(_value(r, "dtc_m"), p["dtc_m"]),
@@ -213,9 +124,9 @@ def _section_table(runs, title, columns, paper_rows, set_id, key_field, key_labe
     for prow in paper_rows:
         pv = dict(zip(columns, prow))
         key = prow[0]
-        r = _pick(runs, "planar", lambda p, key=key: p["set"] == set_id and _close(p[key_field], key, 0.5 if key_field ==
+        r = pick_run(runs, "planar", lambda p, key=key: p["set"] == set_id and close_to(p[key_field], key, 0.5 if key_field ==
                                                                             "wind_kmh" else 1e-3))
-        if r is not None and not _is_ok(r):
+        if r is not None and not is_ok(r):
             rows.append([fmt_key(key)] + ["failed"] * len(ours_keys))
             continue
         cells = [fmt_key(key)]
@@ -230,7 +141,7 @@ def _series(runs, set_id, field, xs, key):
     for c in paper.CONTROLLERS:
         vals = []
         for x in xs:
-            r = _pick(runs, c, lambda p, x=x: p["set"] == set_id and _close(p[field], x, 0.5 if field != "mu" else 1e-3))
+            r = pick_run(runs, c, lambda p, x=x: p["set"] == set_id and close_to(p[field], x, 0.5 if field != "mu" else 1e-3))
             v = _value(r, key)
             vals.append(math.nan if v is None else v)
         out[paper.CONTROLLER_LABELS[c]] = (list(xs), vals)
@@ -248,7 +159,7 @@ def _section_figure(runs, out_dir, fig, set_id, field, xs, xlabel, bar, notes):
         row = [f"{x:g}"]
         for key in ("dtc_m", "overshoot_pct"):
             for c in paper.CONTROLLERS:
-                r = _pick(runs, c, lambda p, x=x: p["set"] == set_id and _close(p[field], x, 0.5 if field != "mu" else 1e-3))
+                r = pick_run(runs, c, lambda p, x=x: p["set"] == set_id and close_to(p[field], x, 0.5 if field != "mu" else 1e-3))
                 row.append(_cell(r, key))
         rows.append(row)
     lines += _table(header, rows) + [""]
@@ -270,7 +181,7 @@ def _section_figure(runs, out_dir, fig, set_id, field, xs, xlabel, bar, notes):
 def _claims(runs):
     s1 = lambda r: placement(r)["set"] == "1"   # noqa: E731
     s12 = lambda r: placement(r)["set"] in ("1", "2")  # noqa: E731
-    ok = [r for r in runs if _is_ok(r)]
+    ok = [r for r in runs if is_ok(r)]
     by_case = {}
     for r in ok:
         if s12(r):
@@ -286,7 +197,7 @@ def _claims(runs):
     else:
         results.append(("nmpc_highest_dtc", "n/a", "no Set 1/2 case with the NMPC and a benchmark"))
     # 2. collisions at 100 km/h
-    at100 = {controller_of(r): r for r in ok if s1(r) and _close(placement(r)["speed_kmh"], 100.0, 0.5)}
+    at100 = {controller_of(r): r for r in ok if s1(r) and close_to(placement(r)["speed_kmh"], 100.0, 0.5)}
     if at100:
         parts = [f"{c}: {'collision' if bool(r.get('collision')) else 'no collision'}" for c, r in sorted(at100.items())]
         holds = (not at100.get("planar", {}).get("collision", False)) and all(
@@ -327,7 +238,7 @@ def _section_best_by_set(runs):
              "Shortfall: the largest amount by which another controller's DTC exceeds the NMPC's.", ""]
     cases = {}
     for r in runs:
-        if _is_ok(r):
+        if is_ok(r):
             cases.setdefault((placement(r)["set"], scenario_name(r)), {})[controller_of(r)] = r
     rows = []
     for set_name in ("1", "2", "3", "4", "prebrake", "nominal", "other"):
@@ -358,7 +269,7 @@ def _section_solve(runs, out_dir, notes):
     rows, labels, p50, p99, mx = [], [], [], [], []
     for r in runs:
         label = f"{controller_of(r)}:{scenario_name(r)}"
-        if not _is_ok(r):
+        if not is_ok(r):
             rows.append([controller_of(r), scenario_name(r), "failed", "–", "–", "–", "–"])
             continue
         rows.append([controller_of(r), scenario_name(r), _f(r.get("solve_ms_p50")), _f(r.get("solve_ms_p99")),
@@ -383,15 +294,15 @@ def _section_runs(runs):
     rows = []
     for r in runs:
         p = placement(r)
-        rows.append([p["set"] or "?", scenario_name(r), controller_of(r), "ok" if _is_ok(r) else "**failed**",
+        rows.append([p["set"] or "?", scenario_name(r), controller_of(r), "ok" if is_ok(r) else "**failed**",
                      _cell(r, "collision"), _cell(r, "dtc_m"), _cell(r, "overshoot_pct"), _cell(r, "settling_s"),
                      _cell(r, "rise_s"), _cell(r, "y_nrmse_pct"), _cell(r, "d_off_m"), _cell(r, "ay_max_mps2"),
                      _cell(r, "beta_max_deg"), _cell(r, "deadline_misses"), _cell(r, "solve_ms_p99"),
-                     "" if _is_ok(r) else str(r.get("error") or "failed").replace("|", "/").splitlines()[0][:120]])
+                     "" if is_ok(r) else str(r.get("error") or "failed").replace("|", "/").splitlines()[0][:120]])
     lines += _table(["set", "scenario", "controller", "status", "collision", "DTC [m]", "M_p [%]", "T_s [s]",
                      "T_r [s]", "y NRMSE [%]", "D_off [m]", "a_y,max [m/s²]", "β max [deg]", "misses",
                      "solve p99 [ms]", "error"], rows)
-    failed = [r for r in runs if not _is_ok(r)]
+    failed = [r for r in runs if not is_ok(r)]
     lines += ["", "### Failed runs", ""]
     if failed:
         lines += [f"- {controller_of(r)} / {scenario_name(r)}: {r.get('error') or 'failed (no error text)'}"
@@ -459,7 +370,7 @@ def write_report(results: list, out_dir) -> Path:
             r["set"] = placement(r)["set"]
         runs.append(r)
     notes = []
-    n_failed = sum(not _is_ok(r) for r in runs)
+    n_failed = sum(not is_ok(r) for r in runs)
     lines = ["# HIL NMPC campaign report", "",
              f"Generated {datetime.now(UTC).strftime('%Y-%m-%d %H:%M UTC')}: {len(runs)} runs, "
              f"{len(runs) - n_failed} ok, {n_failed} failed. Reference: Chowdhri et al. 2021, Control Eng. Practice "
