@@ -32,7 +32,8 @@ import can
 import pytest
 
 from tools.vcan import vcan_status, vcan_up
-from tools.vm import GuestStep, StepResult, run_steps, vm_available
+from tools.vm import vm_available
+from tools.vm_steps import GuestStep, StepResult, run_steps
 
 pytestmark = pytest.mark.vcan
 
