@@ -4,6 +4,7 @@ import json
 
 from dbc.bus import BITRATE
 from dbc.codec import load_contract
+from dbc.messages import COMMAND_COPIES, COMMAND_MESSAGES
 
 
 def frame_bits_worst_case(data_bytes: int, extended_id: bool = False) -> int:
@@ -21,13 +22,14 @@ def report(dbc_path=None, bitrate: int = BITRATE) -> dict:
     messages, total, secoc_load = [], 0.0, 0.0
     for spec in sorted(contract.specs.values(), key=lambda s: s.frame_id):
         bits = frame_bits_worst_case(spec.length)
-        load = 100.0 * bits / spec.cycle_time_s / bitrate if spec.cycle_time_s else 0.0
+        copies = COMMAND_COPIES if spec.name in COMMAND_MESSAGES else 1     # commands go out twice (docs/can-contract.md §3.3)
+        load = 100.0 * copies * bits / spec.cycle_time_s / bitrate if spec.cycle_time_s else 0.0
         total += load
         if spec.name in authenticators:
             secoc_load += load
         messages.append({"secoc_authenticator": spec.name in authenticators, "name": spec.name, "id": f"0x{spec.frame_id:03X}", "dlc": spec.length,
                          "senders": list(spec.senders), "cycle_time_ms": spec.cycle_time_s * 1000 if spec.cycle_time_s else None,
-                         "e2e_data_id": spec.data_id, "frame_bits_worst_case": bits, "bus_load_pct": round(load, 3),
+                         "e2e_data_id": spec.data_id, "frame_bits_worst_case": bits, "copies_per_cycle": copies, "bus_load_pct": round(load, 3),
                          "signals": len(spec.db_message.signals)})
     unprotected = [m["name"] for m in messages if m["cycle_time_ms"] and m["e2e_data_id"] is None]
     return {"dbc": str(contract.path.name), "bitrate": bitrate, "messages": messages,
