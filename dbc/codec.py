@@ -255,7 +255,12 @@ class Receiver:
                     # A jump that follows the previous refused one while the followed stream went on in
                     # between is a second consistent stream (divergence); RESYNC_JUMP_FRAMES of them in a row
                     # with nothing from the followed stream between them, and no conflict active, are the
-                    # same sender after a loss (a receiver that fell behind sees no gap): follow it
+                    # same sender after a loss (a receiver that fell behind sees no gap): follow it.
+                    # A copy of the refused jump (COMMAND_COPIES) is no new evidence: it leaves the run as it is
+                    if counter == state.newcomer:
+                        self.rejected["counter_jump"] += 1
+                        state.counter_fail = min(state.counter_fail + 1, RX_COUNTER_FAIL_LIMIT)
+                        return None
                     follows = state.newcomer is not None and 0 < e2e.counter_delta(state.newcomer, counter) <= COUNTER_MAX_DELTA
                     state.newcomer = counter
                     if follows and state.interleaved:
