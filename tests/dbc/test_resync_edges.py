@@ -211,3 +211,42 @@ def test_forward_jumps_in_a_row_never_become_the_trusted_chain():
         assert gate.offer(_cmd(50 * i), i * ECU_CYCLE_S)                        # each one a jump, allowed
     last = 50 * (2 * GATE_TRUST_COMMANDS - 1)
     assert not gate.offer(_cmd(last + 1), 1.0, conflict=True) and gate.rejected["conflict"] == 1
+
+
+# --- a DBC (--dbc) with an unprotected message and an event message (no GenMsgCycleTime) ---------------
+_EVENT_DBC = """VERSION ""
+
+NS_ :
+
+BS_:
+
+BU_: A B
+
+BO_ 16 EVENT_E2E: 8 A
+ SG_ value : 0|8@1+ (1,0) [0|255] "" B
+ SG_ alive_counter : 52|4@1+ (1,0) [0|15] "" B
+ SG_ crc8 : 56|8@1+ (1,0) [0|255] "" B
+
+BO_ 17 PLAIN: 2 A
+ SG_ level : 0|8@1+ (1,0) [0|100] "" B
+
+BA_DEF_ BO_ "E2EDataID" INT 0 65535;
+BA_DEF_DEF_ "E2EDataID" 0;
+BA_ "E2EDataID" BO_ 16 16;
+"""
+
+
+def test_without_a_counter_or_a_period_the_receiver_applies_no_counter_or_time_rule(tmp_path):
+    from dbc.codec import Contract
+    path = tmp_path / "event.dbc"
+    path.write_text(_EVENT_DBC)
+    contract = Contract(path)
+    rx, p = Receiver(contract), Packer(contract)
+    assert rx.feed(p.pack("PLAIN", {"level": 7}), now=0.0) == ("PLAIN", {"level": 7}, None)   # no counter
+    assert rx.feed(p.pack("PLAIN", {"level": 7}), now=0.0) is not None and rx.lost_frames == 0
+    assert rx.feed(p.pack("EVENT_E2E", {"value": 1}, counter=1), now=0.0) is not None
+    assert rx.is_valid("PLAIN", now=1e6) and rx.is_valid("EVENT_E2E", now=1e6)   # events never go stale
+    # no period: no duplicate window and no conflict window, a counter repeated later is a repeated counter
+    assert rx.feed(p.pack("EVENT_E2E", {"value": 1}, counter=1), now=0.3) is None
+    assert rx.feed(p.pack("EVENT_E2E", {"value": 2}, counter=1), now=0.5) is None
+    assert rx.rejected["counter_repeated"] == 2 and rx.rejected["conflict"] == 0 and rx.duplicates == 0
