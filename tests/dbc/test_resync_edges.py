@@ -6,7 +6,7 @@ import pytest
 
 from dbc import integrity, messages
 from dbc.codec import COUNTER_WINDOW_PERIODS, DUPLICATE_WITHIN_PERIODS, RESYNC_JUMP_FRAMES, Packer, Receiver
-from dbc.limits import ECU_CYCLE_S, GATE_COMMAND_TIMEOUT_CYCLES
+from dbc.limits import ECU_CYCLE_S, GATE_COMMAND_TIMEOUT_CYCLES, RX_COUNTER_FAIL_LIMIT
 from plant.gate import CYCLE_MODULO, GATE_TRUST_COMMANDS, SafetyGate
 
 PERIOD = 0.010                     # VEH_DYN, VEH_TIME (GenMsgCycleTime 10)
@@ -132,6 +132,17 @@ def test_copies_of_the_frames_after_a_loss_still_resync_after_three_counters():
     assert rx.rejected["counter_jump"] == 2 * 4 and rx.duplicates == 2 * 2          # cycles 5, 6 refused; 0, 7 copied
 
 
+def test_every_refused_jump_and_each_copy_of_it_counts_towards_the_counter_fail_limit():
+    rx, p = Receiver(), Packer()
+    assert rx.feed(_dyn(p, 0), now=0.0)
+    refused = (5, 5, 9, 9, 13)                                      # 4 apart: never a run, copies of each
+    assert RX_COUNTER_FAIL_LIMIT == len(refused)
+    valid = []
+    for i, counter in enumerate(refused, start=1):
+        assert rx.feed(_dyn(p, counter), now=0.0001 * i) is None
+        valid.append(rx.is_valid("VEH_DYN", now=0.001))
+    assert valid == [True] * (RX_COUNTER_FAIL_LIMIT - 1) + [False] and rx.rejected["counter_jump"] == len(refused)
+
 def test_after_a_divergence_a_newcomer_frame_right_behind_it_is_a_jump_not_a_second_divergence():
     rx, p = Receiver(), Packer()
     assert rx.feed(_dyn(p, 0), now=0.0)
@@ -212,6 +223,14 @@ def test_forward_jumps_in_a_row_never_become_the_trusted_chain():
     last = 50 * (2 * GATE_TRUST_COMMANDS - 1)
     assert not gate.offer(_cmd(last + 1), 1.0, conflict=True) and gate.rejected["conflict"] == 1
 
+
+def test_the_plant_step_just_before_its_32_bit_wrap_is_inside_its_range():
+    """At 2^32 - 1 the range check's 1e-9 allowance is below the float resolution: the edge itself must pass."""
+    rx, p = Receiver(), Packer()
+    last = 2 ** 32 - 1
+    got = rx.feed(_time(p, 0, step=last), now=0.0)
+    assert got is not None and got[1]["plant_step"] == last and rx.rejected["range"] == 0
+    assert rx.feed(_time(p, 1, step=last + 1), now=PERIOD)[1]["plant_step"] == 0        # and wraps to 0
 
 # --- a DBC (--dbc) with an unprotected message and an event message (no GenMsgCycleTime) ---------------
 _EVENT_DBC = """VERSION ""
