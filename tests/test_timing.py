@@ -155,8 +155,10 @@ def test_plant_silence_gives_fault_within_three_cycles_then_recovery(tmp_path):
 
 
 def test_killed_ecu_makes_the_plant_gate_release_the_brakes(tmp_path):
-    # pre-braking: the ECU holds brake torque when it dies
-    run = run_session("loopback", "prebrake", "planar", tmp_path, kill_ecu_at_s=2.0)
+    # pre-braking (1-3 s of the scenario): the ECU holds brake torque when it dies, 2 s into the
+    # scenario; timed from its start, not the plant's, since the ECU takes 1.4-3.3 s to start
+    # on a loaded machine, and a kill before the pre-braking tested nothing
+    run = run_session("loopback", "prebrake", "planar", tmp_path, kill_ecu_at_s=2.0, from_scenario_start=True)
     plant = run["plant"]
     assert plant["gate"]["timeouts"] >= 1
     with open(tmp_path / "truth.csv") as f:
