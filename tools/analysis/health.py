@@ -23,7 +23,8 @@ def minute_series(decoded, st, rollover: dict, ecu_health: list | None = None) -
     if st is None or st["t"].size < 2:
         return []
     sim = lambda tb: bus_to_sim(st, np.asarray(tb, dtype=float))   # noqa: E731
-    steer = np.asarray(decoded.frame_times.get("ECU_STEER_CMD", []), dtype=float)
+    # accepted frames only, as tools/analysis/timing.py: the second copy of each command is refused as a duplicate
+    steer = np.asarray(decoded.accepted_times.get("ECU_STEER_CMD", []), dtype=float)
     steer_sim = sim(steer) if steer.size else steer
     t_end = float(st["t"][-1])
     st_bus = np.sort(st["t_bus"])
