@@ -18,6 +18,16 @@ from tools.session import free_port, run_session
 pytestmark = pytest.mark.slow
 
 
+@pytest.fixture(autouse=True)
+def _bus_token():
+    """The attacker models a node already on the bus, so it holds the run's token (as in hil attack).
+    Set here, before the session's thread and the attacker start, so both see the same one (the
+    session keeps a token that is set); before, the attacker raced the session for it."""
+    from dbc import loopback
+    with loopback.run_token():
+        yield
+
+
 def _short(tmp_path, seconds):
     from plant.scenario import load_scenario
     text = Path(load_scenario("nominal").path).read_text()
