@@ -120,3 +120,17 @@ def socket_queue_bytes(bus) -> dict:
     except (OSError, ValueError):
         return {}
     return out
+
+
+def host_steal_s(path: str = "/proc/stat") -> float | None:
+    """CPU time the hypervisor ran something else while this machine's vCPUs were ready to run,
+    summed over the vCPUs since boot (the `steal` column of /proc/stat, in clock ticks), in s.
+    A real-time process in a VM can do nothing against it; the health series records it per minute
+    so that a deadline miss in a minute with steal is told apart from one of the ECU's own
+    (docs/timing.md). None where /proc/stat is missing or has no steal column."""
+    try:
+        with open(path) as f:
+            fields = f.readline().split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK") if fields[0] == "cpu" else None
+    except (OSError, IndexError, ValueError):
+        return None

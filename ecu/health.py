@@ -1,6 +1,8 @@
 """Per-minute health of an ECU run, so that a drift over an hour shows as a trend: deadline
 misses, fallback and FAULT cycles, command-period p99 deviation, tick-to-command latency p99,
-solve time p99, resident memory, CPU time, and the bus socket's queue depths.
+solve time p99, resident memory, CPU time, the bus socket's queue depths, and the CPU time the
+hypervisor stole from the machine (dbc.realtime.host_steal_s: a miss in a minute with steal is
+not the ECU's own).
 
 The runtime calls `record` once per cycle (a hook at the end of EcuRuntime.cycle) and puts
 `series()` in its summary. Memory is bounded: one minute of per-cycle values (about 1,700
@@ -13,7 +15,7 @@ import time
 import numpy as np
 
 from dbc.limits import ECU_CYCLE_S
-from dbc.realtime import rss_bytes, socket_queue_bytes
+from dbc.realtime import host_steal_s, rss_bytes, socket_queue_bytes
 
 WINDOW_S = 60.0              # one row per minute of the ECU's clock (simulation time in lockstep)
 MAX_WINDOWS = 24 * 60        # a day of rows; later minutes are counted in `dropped_windows`
@@ -25,6 +27,10 @@ def _p(values, q):
     v = np.asarray(values, dtype=float)
     v = v[np.isfinite(v)]
     return round(float(np.percentile(v, q)) * 1e3, 4) if v.size else None
+
+
+def _since(start_s, now_s):
+    return None if start_s is None or now_s is None else round((now_s - start_s) * 1e3, 1)
 
 
 class HealthSeries:
@@ -44,6 +50,7 @@ class HealthSeries:
         self._periods, self._latency, self._solve = [], [], []
         self._rx_max = self._tx_max = None
         self._cpu0 = time.process_time()
+        self._steal0 = host_steal_s()
         self._base = dict(self._last)
 
     def record(self, tick_s: float, sent_s: float, latency_s: float, solve_s: float, counters) -> None:
@@ -77,7 +84,8 @@ class HealthSeries:
             row.update(period_ms_p99_dev=_p(self._periods, 99), latency_ms_p99=_p(self._latency, 99),
                        solve_ms_p99=_p(self._solve, 99), rss_mb=round(rss_bytes() / 2 ** 20, 2),
                        cpu_s=round(time.process_time() - self._cpu0, 3),
-                       rx_queue_bytes_max=self._rx_max, tx_queue_bytes_max=self._tx_max)
+                       rx_queue_bytes_max=self._rx_max, tx_queue_bytes_max=self._tx_max,
+                       host_steal_ms=_since(self._steal0, host_steal_s()))
             self.rows.append(row)
         self._new_window()
 

@@ -14,12 +14,15 @@ HEALTH_PANELS = (   # (key, label, unit)
     ("cpu_s", "ECU CPU time", "s per min"),
     ("rx_queue_bytes_max", "bus rx queue (max)", "bytes"),
     ("tx_queue_bytes_max", "bus tx queue (max)", "bytes"),
+    ("host_steal_ms", "host steal (VM, all vCPUs)", "ms per min"),
 )
 
 
 def health(path, rows: list, title: str = "per-minute health"):
     """One panel per series against the minute of the run; partial minutes hollow."""
-    fig, axes = plt.subplots(4, 2, figsize=(11, 9), sharex=True)
+    fig, axes = plt.subplots(5, 2, figsize=(11, 11), sharex=True)
+    for ax in axes.flat[len(HEALTH_PANELS):]:
+        ax.set_visible(False)
     minutes = np.array([r["minute"] for r in rows], dtype=float)
     partial = np.array([bool(r.get("partial")) for r in rows])
     for ax, (key, label, unit) in zip(axes.flat, HEALTH_PANELS):
@@ -36,8 +39,9 @@ def health(path, rows: list, title: str = "per-minute health"):
             ax.text(0.5, 0.5, "not recorded", ha="center", va="center", transform=ax.transAxes, color="0.5")
         ax.set_ylabel(f"{label}\n[{unit}]", fontsize=8)
         ax.grid(alpha=0.3)
-    for ax in axes[-1]:
+    for ax in axes.flat[len(HEALTH_PANELS) - 2:len(HEALTH_PANELS)]:
         ax.set_xlabel("minute of the run")
+        ax.xaxis.set_tick_params(labelbottom=True)
     fig.suptitle(title)
     return _save(fig, path)
 

@@ -16,6 +16,7 @@ from tools.analysis.health import worst
 
 GROWTH_FROM_S = 60.0        # memory growth is counted from the end of the first minute (start-up allocations settled)
 PLANT_RSS_EVERY_S = 10.0    # plant.process.RSS_EVERY_S
+STEAL_MINUTE_MS = 0.0       # a minute with more steal than this was one the VM was preempted in (resolution: a 10 ms clock tick)
 
 
 def track_file(base: str, duration_s: float, out: Path) -> Path:
@@ -41,6 +42,16 @@ def _growth(samples_mb, every_s: float):
     return round(samples_mb[-1] - samples_mb[start], 2)
 
 
+def _steal(health: list) -> dict:
+    """The hypervisor's steal time (ecu/health.py): the run's total, the worst minute, and the
+    deadline misses that fell in minutes with more than STEAL_MINUTE_MS of it."""
+    rows = [r for r in health if r.get("host_steal_ms") is not None]
+    if not rows:
+        return {"run": None, "worst_minute": None, "misses_in_steal_minutes": None}
+    return {"run": round(sum(r["host_steal_ms"] for r in rows), 1), "worst_minute": max(r["host_steal_ms"] for r in rows),
+            "misses_in_steal_minutes": sum(r["deadline_misses"] for r in rows if r["host_steal_ms"] > STEAL_MINUTE_MS)}
+
+
 def report(run: dict, analysis: dict | None, duration_s: float) -> dict:
     ecu, plant = run["ecu"] or {}, run["plant"] or {}
     health = ecu.get("health") or []
@@ -58,6 +69,7 @@ def report(run: dict, analysis: dict | None, duration_s: float) -> dict:
         "latency_ms_p99": {"run": ecu.get("latency_ms_p99"), "worst_minute": worst(health, "latency_ms_p99")},
         "solve_ms_p99": {"run": ecu.get("solve_ms_p99"), "worst_minute": worst(health, "solve_ms_p99")},
         "deadline_misses_worst_minute": worst(health, "deadline_misses"),
+        "host_steal_ms": _steal(health),
         "rss_growth_mb": {"ecu": _growth(ecu_rss, 60.0), "plant": _growth(plant.get("rss_mb"), PLANT_RSS_EVERY_S)},
         "rss_mb_end": {"ecu": ecu_rss[-1] if ecu_rss else None, "plant": (plant.get("rss_mb") or [None])[-1]},
         "collisions": track.get("collisions"), "manoeuvres": track.get("manoeuvres"),
@@ -124,6 +136,8 @@ def format_report(r: dict) -> str:
         f"latency p99 {f(r['latency_ms_p99']['run'])} ms (worst minute {f(r['latency_ms_p99']['worst_minute'])})",
         f"  RSS growth ECU {f(r['rss_growth_mb']['ecu'], '.2f')} MB, plant {f(r['rss_growth_mb']['plant'], '.2f')} MB; "
         f"DTC min {f((r['dtc_m'] or {}).get('min'))} m, overshoot max {f((r['overshoot_pct'] or {}).get('max'), '.2f')} %",
+        f"  host steal {f(r['host_steal_ms']['run'], '.0f')} ms over the run, worst minute {f(r['host_steal_ms']['worst_minute'], '.0f')} ms; "
+        f"deadline misses in minutes with steal: {r['host_steal_ms']['misses_in_steal_minutes']}",
         f"  trace {r['trace']} ({r['trace_mb']} MB), {r['minutes']} minutes of health; plots: {', '.join(r['plots']) or 'none'}",
     ])
 

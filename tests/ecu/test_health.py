@@ -50,3 +50,20 @@ def test_rows_are_bounded(monkeypatch):
     for k in range(10):
         h.record(float(k), float(k), 0.002, 0.001, c)
     assert len(h.series()) == 3 and h.dropped_windows >= 6
+
+
+def test_each_minute_has_the_hosts_steal_time_of_that_minute(monkeypatch):
+    steal = iter([10.0, 10.0, 10.0, 10.25, 10.25])  # s since boot: minute 0 opens, closes; 1 opens, closes; 2 opens
+    monkeypatch.setattr(health, "host_steal_s", lambda: next(steal))
+    h, c = health.HealthSeries(bus=None, window_s=1.0), _counters()
+    for k in range(3):                            # minutes 0 and 1 close; 2 is the partial one
+        h.record(float(k), float(k), 0.002, 0.001, c)
+    rows = h.rows
+    assert [r["host_steal_ms"] for r in rows] == [0.0, 250.0]
+
+
+def test_no_steal_column_is_not_recorded_rather_than_zero(monkeypatch):
+    monkeypatch.setattr(health, "host_steal_s", lambda: None)
+    h, c = health.HealthSeries(bus=None), _counters()
+    h.record(0.0, 0.002, 0.002, 0.001, c)
+    assert h.series()[0]["host_steal_ms"] is None

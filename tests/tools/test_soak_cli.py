@@ -28,3 +28,11 @@ def test_a_campaign_run_of_a_track_keeps_its_track_table(tmp_path):
     path, _ = materialise(spec, tmp_path)
     sc = load_scenario(path)
     assert sc.duration_s == 7200.0 and sc.track == load_scenario("track").track
+
+
+def test_misses_are_attributed_to_the_minutes_the_host_stole_time_in():
+    from tools.soak import _steal
+    rows = [{"host_steal_ms": 0.0, "deadline_misses": 2}, {"host_steal_ms": 40.0, "deadline_misses": 3},
+            {"host_steal_ms": 10.0, "deadline_misses": 0}]
+    assert _steal(rows) == {"run": 50.0, "worst_minute": 40.0, "misses_in_steal_minutes": 3}
+    assert _steal([{"host_steal_ms": None, "deadline_misses": 1}])["run"] is None

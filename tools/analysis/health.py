@@ -1,8 +1,8 @@
 """Per-minute health of a run from its trace: what the ECU's frames say minute by minute
 (deadline misses, fallback cycles from the rolling counters, command-period p99 deviation, state-
 to-command latency p99, solve time p99, bus frames). Minutes are of simulation time, so a
-lockstep run bins as a real-time one. The ECU's own series (RSS, CPU time, socket queues: not
-on the bus) come from its summary (`ecu run --summary`) and are merged by minute when given."""
+lockstep run bins as a real-time one. The ECU's own series (RSS, CPU time, socket queues, the
+host's steal time: not on the bus) come from its summary (`ecu run --summary`) and are merged by minute when given."""
 
 import numpy as np
 
@@ -11,7 +11,7 @@ from tools.analysis.decoding import bus_to_sim
 from tools.analysis.timing import _increments
 
 WINDOW_S = 60.0
-MERGED_KEYS = ("rss_mb", "cpu_s", "rx_queue_bytes_max", "tx_queue_bytes_max")
+MERGED_KEYS = ("rss_mb", "cpu_s", "rx_queue_bytes_max", "tx_queue_bytes_max", "host_steal_ms")
 
 
 def _p99(v):
