@@ -44,6 +44,24 @@ def one_line(exc: BaseException) -> str:
     return (text.splitlines() or [type(exc).__name__])[0]
 
 
+def dispatch(prog: str, parser, argv, domain_errors: tuple[type[BaseException], ...], before=None) -> int:
+    """The main() of the ecu, plant and hil commands: parse `argv`; no command prints the help
+    (status 2); else `before()` (a check that raises a domain error, e.g. the calibration) and the
+    command, both under the policy of `run`."""
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    if before is not None:
+        command = args.func
+
+        def checked(a):
+            before()
+            return command(a)
+        args.func = checked
+    return run(f"{prog} {args.command}", args, domain_errors)
+
+
 def run(prog: str, args, domain_errors: tuple[type[BaseException], ...]) -> int:
     """Run `args.func(args)` under the policy; returns the exit status."""
     try:

@@ -4,7 +4,7 @@ import argparse
 import sys
 
 from dbc.bus import BUS_GIVE_UP_S
-from dbc.cli_policy import add_bus_argument, add_debug_argument, add_key_argument, run
+from dbc.cli_policy import add_bus_argument, add_debug_argument, add_key_argument, dispatch
 from dbc.realtime import RT_PRIORITY_ECU
 from ecu.layout import CONTROLLERS
 from ecu.runtime import PREFETCH_LEAD_S, SEND_DEADLINE_S, SEND_SLOT_S, SPECULATE_LEAD_S
@@ -127,25 +127,12 @@ def _build(args) -> int:
     return 0
 
 
-def _checked(func):
-    def call(args):
-        from ecu.calibration import check_calibration
-        check_calibration()          # a bad HIL_ECU_CALIBRATION is one line before anything runs
-        return func(args)
-    return call
-
-
 def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.command is None:
-        parser.print_help()
-        return 2
     from dbc.bus import BusSpecError
     from dbc.secoc import KeyFileError
-    from ecu.calibration import CalibrationError
-    args.func = _checked(args.func)
-    return run(f"ecu {args.command}", args, (BusSpecError, CalibrationError, KeyFileError, OSError))
+    from ecu.calibration import CalibrationError, check_calibration
+    # a bad HIL_ECU_CALIBRATION is one line and status 2 before anything runs
+    return dispatch("ecu", build_parser(), argv, (BusSpecError, CalibrationError, KeyFileError, OSError), before=check_calibration)
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@ import json
 import sys
 
 from dbc.bus import BUS_GIVE_UP_S
-from dbc.cli_policy import add_bus_argument, add_debug_argument, add_key_argument, run
+from dbc.cli_policy import add_bus_argument, add_debug_argument, add_key_argument, dispatch
 
 DESCRIPTION = """Vehicle plant simulator (double-track, Magic Formula tyres, hydraulic brakes).
 
@@ -78,16 +78,11 @@ def _bench(args) -> int:
 
 
 def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.command is None:
-        parser.print_help()
-        return 2
     from dbc.bus import BusSpecError
     from dbc.secoc import KeyFileError
     from plant.params import ParamsError
     from plant.scenario import ScenarioError
-    return run(f"plant {args.command}", args, (BusSpecError, ScenarioError, ParamsError, KeyFileError, OSError))
+    return dispatch("plant", build_parser(), argv, (BusSpecError, ScenarioError, ParamsError, KeyFileError, OSError))
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@
 import argparse
 import sys
 
-from dbc.cli_policy import add_debug_argument, run
+from dbc.cli_policy import add_debug_argument, dispatch
 from tools.commands import (
     analyze,
     bench,
@@ -74,24 +74,11 @@ def domain_errors() -> tuple:
     return (BusSpecError, ContractError, CalibrationError, ScenarioError, ParamsError, AnalyzeError, OSError)
 
 
-def _checked(func):
+def main(argv=None) -> int:
     """The ECU calibration (HIL_ECU_CALIBRATION) is checked before any command runs, so a bad
     name is one line and status 2 rather than an import error deep in a command."""
-    def call(args):
-        from ecu.calibration import check_calibration
-        check_calibration()
-        return func(args)
-    return call
-
-
-def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.command is None:
-        parser.print_help()
-        return 2
-    args.func = _checked(args.func)
-    return run(f"hil {args.command}", args, domain_errors())
+    from ecu.calibration import check_calibration
+    return dispatch("hil", build_parser(), argv, domain_errors(), before=check_calibration)
 
 
 if __name__ == "__main__":
