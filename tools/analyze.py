@@ -28,7 +28,7 @@ from tools import kpi
 from tools.analysis.control import CONTROL_KEYS, constraint_checks, control, friction_use
 from tools.analysis.decoding import DecodedTrace, bus_to_sim, decode, state_arrays
 from tools.analysis.definitions import DEFINITIONS
-from tools.analysis.health import minute_series, worst
+from tools.analysis.health import minute_series, misses_with_plant_stalls, worst
 from tools.analysis.integrity import integrity
 from tools.analysis.manoeuvres import is_track, track_kpis
 from tools.analysis.reading import GARBLED, READER_ERROR, AnalyzeError, load_truth, read_trace
@@ -136,6 +136,7 @@ def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s
     result["health"] = minute_series(decoded, st, contract.rollover, ecu_health)
     result["health_worst"] = {k: worst(result["health"], k) for k in
                               ("deadline_misses", "period_ms_p99_dev", "latency_ms_p99", "solve_ms_p99")}
+    result["stalls"] = misses_with_plant_stalls(decoded, st)
     if st is None:
         notes.append("no complete VEH_* state sample in the trace: no control KPIs")
     elif track is not None:

@@ -81,7 +81,7 @@ def report(run: dict, analysis: dict | None, duration_s: float) -> dict:
         "trace": run["trace"], "trace_mb": round(Path(run["trace"]).stat().st_size / 2 ** 20, 1) if Path(run["trace"]).exists() else None,
         "analysis": None if analysis is None else {k: analysis.get(k) for k in (
             "frames", "bad_frames", "lost_frames", "cycles", "deadline_misses", "fallback_cycles", "period_ms_p99_dev",
-            "latency_ms_p99", "health_worst")},
+            "latency_ms_p99", "health_worst", "stalls")},
         "plots": (analysis or {}).get("plots", []),
     }
 
@@ -137,7 +137,8 @@ def format_report(r: dict) -> str:
         f"  RSS growth ECU {f(r['rss_growth_mb']['ecu'], '.2f')} MB, plant {f(r['rss_growth_mb']['plant'], '.2f')} MB; "
         f"DTC min {f((r['dtc_m'] or {}).get('min'))} m, overshoot max {f((r['overshoot_pct'] or {}).get('max'), '.2f')} %",
         f"  host steal {f(r['host_steal_ms']['run'], '.0f')} ms over the run, worst minute {f(r['host_steal_ms']['worst_minute'], '.0f')} ms; "
-        f"deadline misses in minutes with steal: {r['host_steal_ms']['misses_in_steal_minutes']}",
+        f"deadline misses in minutes with steal: {r['host_steal_ms']['misses_in_steal_minutes']}; "
+        f"while the plant was stalled too (trace): {((r['analysis'] or {}).get('stalls') or {}).get('with_plant_stall')}",
         f"  trace {r['trace']} ({r['trace_mb']} MB), {r['minutes']} minutes of health; plots: {', '.join(r['plots']) or 'none'}",
     ])
 

@@ -7,10 +7,12 @@ host's steal time: not on the bus) come from its summary (`ecu run --summary`) a
 import numpy as np
 
 from dbc.limits import ECU_CYCLE_S
+from dbc.messages import BusSolverStatus
 from tools.analysis.decoding import bus_to_sim
 from tools.analysis.timing import _increments
 
 WINDOW_S = 60.0
+PLANT_STALL_S = 0.015        # a gap between state samples (10 ms apart) this long: the plant did not send on time
 MERGED_KEYS = ("rss_mb", "cpu_s", "rx_queue_bytes_max", "tx_queue_bytes_max", "host_steal_ms")
 
 
@@ -64,3 +66,22 @@ def worst(rows: list, key: str):
     """The largest value over the minutes, the last (partial) one included: a miss in it counts."""
     values = [r[key] for r in rows if r.get(key) is not None]
     return max(values) if values else None
+
+
+def misses_with_plant_stalls(decoded, st) -> dict:
+    """Which deadline misses (ECU_STATUS solver_status TIMEOUT) came while the plant, a process of
+    its own, was late with its state samples as well. Two processes stalled in the same cycle
+    point at the machine (a VM preempted by its host, docs/timing.md §4), not at the ECU's solve.
+    A miss's status frame leaves after the send deadline, so its cycle is the ECU period before it;
+    a plant gap that overlaps that window counts."""
+    miss_t = np.asarray([t for t, v in decoded.status if int(v["solver_status"]) == BusSolverStatus.TIMEOUT], dtype=float)
+    out = {"deadline_misses": int(miss_t.size), "with_plant_stall": None, "plant_stalls": None}
+    if st is None or st["t_bus"].size < 2:
+        return out
+    t = np.sort(st["t_bus"])
+    gap = np.diff(t)
+    stall = gap > PLANT_STALL_S
+    g0, g1 = t[:-1][stall], t[1:][stall]
+    out["plant_stalls"] = int(stall.sum())
+    out["with_plant_stall"] = int(sum(bool(np.any((g0 < m) & (g1 > m - ECU_CYCLE_S))) for m in miss_t))
+    return out
