@@ -16,6 +16,7 @@ pace is not the simulated one.
 import json
 import math
 import sys
+from collections import Counter
 from dataclasses import asdict
 from pathlib import Path
 
@@ -31,7 +32,7 @@ from tools.analysis.definitions import DEFINITIONS
 from tools.analysis.health import minute_series, misses_with_plant_stalls, worst
 from tools.analysis.integrity import integrity
 from tools.analysis.manoeuvres import is_track, track_kpis
-from tools.analysis.reading import GARBLED, READER_ERROR, AnalyzeError, load_truth, read_trace
+from tools.analysis.reading import GARBLED, READER_ERROR, AnalyzeError, iter_trace, load_truth, read_trace
 from tools.analysis.text import format_summary
 from tools.analysis.timing import ecu_timing, message_timing
 
@@ -77,15 +78,15 @@ def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s
     """Analyse one trace. Returns a JSON-ready dict (see DEFINITIONS for every KPI).
     Raises AnalyzeError for a missing or unreadable trace / truth file, ContractError for the DBC."""
     contract = load_contract(str(dbc_path) if dbc_path else None)
-    frames, bad = read_trace(trace_path)
     truth = load_truth(truth_path) if truth_path else None
-    decoded = decode(frames, contract)
+    bad = Counter()
+    decoded = decode(iter_trace(trace_path, bad), contract)     # streamed: any length in flat memory
     rejected = decoded.receiver["rejected"]
     kinds = {k: int(bad.get(k, 0)) for k in (GARBLED, READER_ERROR)}
     kinds.update({k: int(rejected.get(k, 0)) for k in REJECT_KINDS})
     duration = decoded.duration_s
     notes = []
-    if not frames:
+    if not decoded.frames:
         notes.append("the trace holds no readable frames")
     if bad.get(READER_ERROR):
         notes.append("the trace reader stopped on a broken record; the rest of the file was not read")
@@ -100,8 +101,8 @@ def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s
 
     result = {
         "trace": str(trace_path), "dbc": str(contract.path), "truth": str(truth_path) if truth_path else None,
-        "auth": _auth(frames, contract, key_file),
-        "frames": len(frames), "duration_s": duration,
+        "auth": _auth(trace_path, contract, key_file),
+        "frames": decoded.frames, "duration_s": duration,
         "bad_frames": int(sum(kinds.values())), "bad_frame_kinds": kinds,
         "lost_frames": int(decoded.receiver["lost_frames"]),
         "accepted_frames": int(sum(decoded.receiver["accepted"].values())),
@@ -232,14 +233,15 @@ def make_plots(out, decoded, st, info, ctrl, friction, timing, track=None, healt
     return [str(p) for p in written], notes
 
 
-def _auth(frames, contract, key_file):
-    """With a key (--key-file, or HIL_SECOC_KEY_FILE): the authentication of the run (tools/analysis/auth.py)."""
+def _auth(trace_path, contract, key_file):
+    """With a key (--key-file, or HIL_SECOC_KEY_FILE): the authentication of the run (tools/analysis/auth.py),
+    on a second streamed pass over the trace."""
     from dbc import secoc
     key = secoc.key_from(key_file)
     if key is None:
         return None
     from tools.analysis.auth import auth_check
-    return auth_check(frames, contract, key)
+    return auth_check(iter_trace(trace_path, Counter()), contract, key)
 
 
 def main(args) -> int:

@@ -233,3 +233,15 @@ def test_hil_cli_analyze(clean, capsys):
     path, _ = clean
     assert hil(["analyze", str(path), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["cycles"] > 0
+
+
+def test_a_trace_read_in_small_chunks_gives_the_same_analysis(tmp_path, synth, monkeypatch):
+    """The reader streams candump text CHUNK_LINES at a time (an hour's trace in flat memory): with
+    chunks of 7 lines, garbled lines among them, every figure is the one of a single-chunk read."""
+    from tools.analysis import reading
+    path = faulty_log(tmp_path, synth)
+    whole = analyze(path)
+    monkeypatch.setattr(reading, "CHUNK_LINES", 7)
+    chunked = analyze(path)
+    assert chunked == whole and chunked["bad_frame_kinds"]["garbled_line"] == 5
+    assert chunked["frames"] == len(reading.read_trace(path)[0]) > 1000

@@ -16,7 +16,8 @@ from tools.dbc_report import frame_bits_worst_case
 @dataclass
 class DecodedTrace:
     """What the trace holds, on bus time relative to its first frame (t0, an absolute timestamp)."""
-    t0: float = 0.0
+    t0: float | None = 0.0
+    frames: int = 0                                                     # frames read
     frame_times: dict[str, list[float]] = field(default_factory=dict)   # per DBC message, every frame on the wire
     accepted_times: dict[str, list[float]] = field(default_factory=dict)  # ... only those that passed the checks
     unknown_times: list[float] = field(default_factory=list)            # frames of no DBC message
@@ -41,20 +42,19 @@ class DecodedTrace:
 
 
 def decode(frames, contract) -> DecodedTrace:
-    """Validate and decode every frame; assemble state samples, scenario and commands."""
-    t0 = None
-    for msg in frames:
-        if msg.timestamp is not None:
-            t0 = msg.timestamp
-            break
-    t0 = t0 or 0.0
+    """Validate and decode every frame, in one pass over any iterable (reading.iter_trace streams
+    a file); assemble state samples, scenario and commands. Times are relative to the first
+    frame with a timestamp."""
     receiver = Receiver(contract, clock=lambda: 0.0)
     states, scenarios, commands = state_assembler(), scenario_assembler(), command_assembler()
     plausibility = PlausibilityFilter()          # as the ECU does: an implausible state sample is not used
-    out = DecodedTrace(t0=t0)
+    out = DecodedTrace(t0=None)
     by_id = contract.by_id
     for msg in frames:
-        t = (msg.timestamp or 0.0) - t0
+        out.frames += 1
+        if out.t0 is None and msg.timestamp is not None:
+            out.t0 = msg.timestamp
+        t = (msg.timestamp or 0.0) - (out.t0 or 0.0)
         out.t_first = t if out.t_first is None else min(out.t_first, t)
         out.t_last = t if out.t_last is None else max(out.t_last, t)
         if not msg.is_error_frame:
@@ -86,6 +86,7 @@ def decode(frames, contract) -> DecodedTrace:
             out.timing.append((t, values))
         elif name == "ECU_REF":
             out.ecu_ref.append((t, values))
+    out.t0 = out.t0 or 0.0
     out.receiver = receiver.stats()
     out.conflict_longest_s, out.conflict_episodes = receiver.conflicts.longest_s, receiver.conflicts.episodes
     out.plausibility = plausibility.stats()

@@ -53,33 +53,29 @@ def _is_candump_text(path: Path) -> bool:
     return False
 
 
+CHUNK_LINES = 20_000        # candump lines handed to python-can's reader at a time: memory stays flat over any length
+
+
 def read_trace(path) -> tuple[list, Counter]:
     """All frames of a trace (in file order) and the bad-line counts of the reader."""
+    bad = Counter()
+    frames = list(iter_trace(path, bad))
+    return frames, bad
+
+
+def iter_trace(path, bad: Counter):
+    """The frames of a trace one by one (in file order), counting bad lines in `bad`: an hour's
+    trace (3 million frames) is never held in memory. Raises AnalyzeError at once, before the
+    first frame, for a missing or unreadable file."""
     path = Path(path)
     if not path.is_file():
         raise AnalyzeError(f"trace not found: {path}")
-    bad = Counter()
-    frames = []
     if _is_candump_text(path):
-        # Pre-filter the lines ourselves: python-can's CanutilsLogReader aborts (raises) on the
-        # first malformed line, and a candump trace cut by Ctrl-C or with noise must still be
-        # analysed. Good lines go through the library reader; bad ones are counted.
-        good = []
         try:
-            with _open_text(path) as f:
-                for line in f:
-                    text = line.strip()
-                    if not text:
-                        continue
-                    if CANDUMP_LINE.match(text):
-                        good.append(text)
-                    else:
-                        bad[GARBLED] += 1
-        except (OSError, EOFError, gzip.BadGzipFile) as exc:
+            f = _open_text(path)
+        except OSError as exc:
             raise AnalyzeError(f"cannot read trace {path}: {exc}") from None
-        reader = can.CanutilsLogReader(io.StringIO("\n".join(good) + "\n"))
-        frames.extend(_safe_iter(reader, bad))
-        return frames, bad
+        return _candump_frames(f, path, bad)
     try:
         reader = can.LogReader(str(path))
     except ValueError as exc:
@@ -88,12 +84,39 @@ def read_trace(path) -> tuple[list, Counter]:
         raise AnalyzeError(f"cannot read trace {path}: {exc.strerror or exc}") from None
     except Exception as exc:  # the binary readers raise their own parse errors on a broken header
         raise AnalyzeError(f"cannot read trace {path}: {type(exc).__name__}: {exc}") from None
-    frames.extend(_safe_iter(reader, bad))
+    return _reader_frames(reader, bad)
+
+
+def _candump_frames(f, path: Path, bad: Counter):
+    """Pre-filter the lines ourselves: python-can's CanutilsLogReader aborts (raises) on the first
+    malformed line, and a candump trace cut by Ctrl-C or with noise must still be analysed. Good
+    lines go through the library reader CHUNK_LINES at a time; bad ones are counted."""
+    good = []
+    with f:
+        try:
+            for line in f:
+                text = line.strip()
+                if not text:
+                    continue
+                if CANDUMP_LINE.match(text):
+                    good.append(text)
+                    if len(good) >= CHUNK_LINES:
+                        yield from _safe_iter(can.CanutilsLogReader(io.StringIO("\n".join(good) + "\n")), bad)
+                        good = []
+                else:
+                    bad[GARBLED] += 1
+        except (OSError, EOFError, gzip.BadGzipFile) as exc:
+            raise AnalyzeError(f"cannot read trace {path}: {exc}") from None
+    if good:
+        yield from _safe_iter(can.CanutilsLogReader(io.StringIO("\n".join(good) + "\n")), bad)
+
+
+def _reader_frames(reader, bad: Counter):
+    yield from _safe_iter(reader, bad)
     try:
         reader.stop()
     except Exception:
         pass
-    return frames, bad
 
 
 def _safe_iter(reader, bad: Counter):
