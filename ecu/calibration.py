@@ -138,6 +138,7 @@ _TUNING_SCHEMA = {
                                    "terminal_scale", "terminal_y", "vx_prebrake")},
     "soft": {"l1": float, "l2": float},
     "solver": {"hpipm_mode": str, "hpipm_iter_max": int, "hpipm_mu0": float, "hpipm_tol": float,
+               "hpipm_tol_comp": float,
                "integrator_substeps": int, "expand": bool},
     "build": {"cc": str, "cflags": list, "blasfeo": str},
 }

@@ -126,8 +126,19 @@ def generate_c(controller: str, out_dir: Path) -> Path:
     cg.add(casadi_function(controller, calibration.load_vehicle(), prebrake_speed_weight(controller, tun)))
     cg.generate(str(out_dir) + os.sep)
     c_file = out_dir / f"{LIB_NAME}.c"
-    c_file.write_text(apply_all(c_file.read_text()))
+    c_file.write_text(apply_all(c_file.read_text(), real_boxes(L.layout(controller))))
     return c_file
+
+
+def real_boxes(lay: L.Layout) -> tuple[list, list]:
+    """(idxbx, idxbu): per stage k = 0..N, the states and controls HPIPM boxes (codegen_patch
+    patch 7): those with a finite bound in lay.w_bounds(), and all of x_0 (pinned each solve)."""
+    import numpy as np
+    lbw, ubw = lay.w_bounds()
+    finite = np.isfinite(lbw) | np.isfinite(ubw)
+    idxbx = [list(range(lay.nx))] + [[i for i in range(lay.nx) if finite[lay.x_index(k) + i]] for k in range(1, lay.N + 1)]
+    idxbu = [[i for i in range(lay.nu) if finite[lay.u_index(k) + i]] for k in range(lay.N)] + [[]]
+    return idxbx, idxbu
 
 
 def _blasfeo_mode(tun) -> str:

@@ -35,13 +35,28 @@ shipping an unpatched solver (tests/ecu/test_codegen_patch.py checks this).
    from each target nonzero to its source nonzero (found by projecting the source's
    indices through the same casadi_project), and from then on is one gather, the same
    copies and the same multiplications: bit-identical.
+7. Only the real boxes: CasADi's HPIPM interface boxes every variable of every stage
+   (nbx = nx, nbu = nu), an unbounded one with -1e8 <= z <= 1e8, so HPIPM carried 2 x 21
+   one-sided box rows per stage of which 12 are real (planar). The boxes are now the
+   variables with a finite bound (ecu.codegen.real_boxes: x_0 pinned in full, the
+   bounded states and the controls from stage 1 on): the dims and box indices are the
+   generated tables hil_nbx/hil_idxbx (and _bu), the dense bounds are compacted onto
+   the boxed entries before HPIPM reads them, and the box multipliers scattered back
+   (zero on the unboxed variables). The QP is the same, the IPM's path is not (its mu
+   averages over fewer rows): the step equals the all-boxes one to the IPM's tolerance,
+   not bit for bit (tests/ecu/test_rti.py states the bound).
+8. A tolerance for the tests: the exported hil_qp_set_tol(tol, iter_max) overrides the
+   configured HPIPM tolerances (all four residuals) and iteration cap of the following
+   QPs, tol <= 0 restores them. Solved tightly, the real-box QP and sqpmethod's all-box
+   QP give one step, which tests/ecu/test_rti.py compares to 1e-6; at the working
+   tolerance the two IPM paths stop at different points.
 """
 
 from __future__ import annotations
 
 import re
 
-PATCH_VERSION = "hil-4"
+PATCH_VERSION = "hil-5"
 
 _MU0 = re.compile(r"^(?P<ind>[ \t]*)p\.hpipm_options\.mu0 = [^;]*;[ \t]*$", re.M)
 _MODE = re.compile(r"^[ \t]*p\.hpipm_options\.mode = (?P<mode>\d+);[ \t]*$", re.M)
@@ -189,5 +204,77 @@ def patch_gathers(src: str) -> str:
     return src[:start] + _GATHER_HELPER.format(n=len(calls)) + body + src[end:]
 
 
-def apply_all(src: str) -> str:
-    return patch_qp_stats(patch_gathers(patch_hpipm_persistent_memory(patch_hpipm_arg_defaults(src))))
+_NB_ASSIGN = ("  p.nbx = nx;\n", "  p.nbu = nu;\n")
+_IDXB_SET = ("d->hidxbx[k][i] = i;", "d->hidxbu[k][i] = i;")
+_QP_SET_ALL = "    d_ocp_qp_set_all(d->hA, d->hB, d->hb,\n"
+_LAM_X = ("      for (k=0;k<p->nbx[i];++k) {\n        d_qp->lam_x[offset+k] = (lam_ub[k+p->nbu[i]]-lam_lb[k+p->nbu[i]])*2;\n"
+          "      }\n      offset += p->nbx[i];\n      for (k=0;k<p->nbu[i];++k) {\n"
+          "        d_qp->lam_x[offset+k] = (lam_ub[k]-lam_lb[k])*2;\n      }\n      offset += p->nbu[i];\n")
+_LAM_X_NEW = ("      for (k=0;k<p->nx[i];++k) d_qp->lam_x[offset+k] = 0;\n"
+              "      for (k=0;k<p->nbx[i];++k) {\n        d_qp->lam_x[offset+d->hidxbx[i][k]] = (lam_ub[k+p->nbu[i]]-lam_lb[k+p->nbu[i]])*2;\n"
+              "      }\n      offset += p->nx[i];\n      for (k=0;k<p->nu[i];++k) d_qp->lam_x[offset+k] = 0;\n"
+              "      for (k=0;k<p->nbu[i];++k) {\n        d_qp->lam_x[offset+d->hidxbu[i][k]] = (lam_ub[k]-lam_lb[k])*2;\n"
+              "      }\n      offset += p->nu[i];\n")
+_COMPACT = """    /* hil: the dense bounds onto the real boxes (patch 7); idxb rises, so in place is safe */
+    for (k=0;k<p->N+1;++k) {
+      for (i=0;i<p->nbx[k];++i) { d->hlbx[k][i] = d->hlbx[k][d->hidxbx[k][i]]; d->hubx[k][i] = d->hubx[k][d->hidxbx[k][i]]; }
+      for (i=0;i<p->nbu[k];++i) { d->hlbu[k][i] = d->hlbu[k][d->hidxbu[k][i]]; d->hubu[k][i] = d->hubu[k][d->hidxbu[k][i]]; }
+    }
+"""
+
+
+def _c_ints(values) -> str:
+    return "{" + ", ".join(str(int(v)) for v in values) + "}" if len(values) else "{0}"
+
+
+def patch_real_boxes(src: str, idxbx: list, idxbu: list) -> str:
+    """Patch 7: HPIPM boxes only the variables listed per stage (idxbx[k], idxbu[k], rising)."""
+    for lst in (idxbx, idxbu):
+        if any(list(ix) != sorted(set(ix)) for ix in lst):
+            raise ValueError("real boxes: each stage's box indices must rise strictly")
+    start = _one(_HPIPM_FN, src, "real boxes")
+    end = src.find("\n}\n", start)
+    body = src[start:end]
+    for anchor in (_QP_SET_ALL, _LAM_X):
+        _one(anchor, body, "real boxes")
+    body = body.replace(_QP_SET_ALL, _COMPACT + _QP_SET_ALL).replace(_LAM_X, _LAM_X_NEW)
+    src = src[:start] + body + src[end:]
+    for old, name in zip(_NB_ASSIGN, ("hil_nbx", "hil_nbu")):
+        _one(old, src, "real boxes")
+        src = src.replace(old, old.replace("nx;", name + ";").replace("nu;", name + ";"))
+    for old, name in zip(_IDXB_SET, ("hil_idxbx", "hil_idxbu")):
+        _one(old, src, "real boxes")
+        src = src.replace(old, old.replace("= i;", f"= {name}[offset+i];"))
+    tables = ("/* hil: the real boxes of each stage (ecu/codegen_patch.py, patch 7) */\n"
+              f"static const int hil_nbx[] = {_c_ints([len(ix) for ix in idxbx])};\n"
+              f"static const int hil_nbu[] = {_c_ints([len(ix) for ix in idxbu])};\n"
+              f"static const int hil_idxbx[] = {_c_ints([i for ix in idxbx for i in ix])};\n"
+              f"static const int hil_idxbu[] = {_c_ints([i for ix in idxbu for i in ix])};\n")
+    setup = src.index("void casadi_hpipm_set_work(")
+    return src[:setup] + tables + src[setup:]
+
+
+_INF_ASSIGN = re.compile(r"^  p\.inf = [^;]*;[ \t]*$", re.M)
+_TOL_OVERRIDE = """  if (hil_tol > 0) {  /* hil: hil_qp_set_tol (ecu/codegen_patch.py, patch 8) */
+    p.hpipm_options.res_g_max = p.hpipm_options.res_b_max = hil_tol;
+    p.hpipm_options.res_d_max = p.hpipm_options.res_m_max = hil_tol;
+    p.hpipm_options.iter_max = hil_iter_max;
+  }
+"""
+
+
+def patch_tolerance_override(src: str) -> str:
+    """Patch 8: hil_qp_set_tol(tol, iter_max) overrides the QP's tolerances (tests only)."""
+    m = _one(_INF_ASSIGN, src, "tolerance override")
+    head = ("/* hil: a tolerance override for the tests (ecu/codegen_patch.py, patch 8) */\n"
+            "static double hil_tol = 0;\nstatic int hil_iter_max = 0;\n")
+    tail = ("\nvoid hil_qp_set_tol(double tol, int iter_max) { hil_tol = tol; hil_iter_max = iter_max; }\n")
+    return head + src[:m.start()] + _TOL_OVERRIDE + src[m.start():] + tail
+
+
+def apply_all(src: str, boxes: tuple | None = None) -> str:
+    """All patches; `boxes` = (idxbx, idxbu) per stage for patch 7 (None: CasADi's all-boxes QP)."""
+    src = patch_hpipm_persistent_memory(patch_hpipm_arg_defaults(src))
+    if boxes is not None:
+        src = patch_real_boxes(src, *boxes)
+    return patch_tolerance_override(patch_qp_stats(patch_gathers(src)))

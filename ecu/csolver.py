@@ -124,6 +124,12 @@ class SolverLibrary:
         self.cost_gradient = CFunction(lib, "cost_gradient", [self.w0, self.p_tick], [self.grad])
         lib.hil_qp_stats.argtypes = [_LLP]
         self._stats = (ctypes.c_longlong * 2)()
+        lib.hil_qp_set_tol.argtypes = [ctypes.c_double, ctypes.c_int]
+
+    def set_qp_tolerance(self, tol: float = 0.0, iter_max: int = 0) -> None:
+        """Tests only: HPIPM's four residual tolerances and iteration cap for the following QPs
+        (ecu/codegen_patch.py patch 8); tol 0 restores the configured ones."""
+        self.lib.hil_qp_set_tol(float(tol), int(iter_max))
 
     @classmethod
     def _dlopen(cls, so_path: Path):

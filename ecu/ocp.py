@@ -173,7 +173,7 @@ def hpipm_options(lay: L.Layout, tun: Tuning) -> dict:
         "N": lay.N, "nx": [lay.nx] * (lay.N + 1), "nu": [lay.nu] * lay.N + [0],
         "ng": [0] + [lay.npath] * (lay.N - 1) + [0], "error_on_fail": False,
         "hpipm": {"mode": s["hpipm_mode"], "iter_max": int(s["hpipm_iter_max"]),
-                  "res_g_max": tol, "res_b_max": tol, "res_d_max": tol, "res_m_max": tol,
+                  "res_g_max": tol, "res_b_max": tol, "res_d_max": tol, "res_m_max": float(s["hpipm_tol_comp"]),
                   "warm_start": 0, **({"mu0": float(s["hpipm_mu0"])} if "hpipm_mu0" in s else {})},
     }
 
@@ -204,17 +204,23 @@ def rti_functions(name: str, veh: Vehicle | None = None, tun: Tuning | None = No
     return prep, qp, cost_gradient, nlp
 
 
-def sqp_rti_solver(name: str, veh: Vehicle | None = None, tun: Tuning | None = None, fname: str = "solver"):
+def sqp_rti_solver(name: str, veh: Vehicle | None = None, tun: Tuning | None = None, fname: str = "solver",
+                   qp_tol: float | None = None, qp_iter_max: int = 100):
     """The same step as CasADi's sqpmethod (one iteration, full step, HPIPM): the reference
-    rti_functions is checked against in tests/ecu/test_rti.py."""
+    rti_functions is checked against in tests/ecu/test_rti.py; qp_tol replaces the QP's four
+    tolerances (and qp_iter_max its iteration cap) to solve the QP tightly."""
     tun = tun or load_tuning()
     nlp = build_nlp(name, veh, tun)
     s = tun.solver
+    qp_opts = hpipm_options(nlp["layout"], tun)
+    if qp_tol is not None:
+        qp_opts["hpipm"].update({k: qp_tol for k in ("res_g_max", "res_b_max", "res_d_max", "res_m_max")},
+                                iter_max=qp_iter_max)
     opts = {
         "qpsol": "hpipm", "max_iter": 1, "max_iter_ls": 0,
         "hess_lag": nlp["hess_gn"], "calc_lam_p": False, "expand": bool(s["expand"]),
         "print_header": False, "print_iteration": False, "print_status": False, "print_time": False,
-        "error_on_fail": False, "qpsol_options": hpipm_options(nlp["layout"], tun),
+        "error_on_fail": False, "qpsol_options": qp_opts,
     }
     solver = ca.nlpsol(fname, "sqpmethod", {"x": nlp["w"], "p": nlp["p"], "f": nlp["f"], "g": nlp["g"]}, opts)
     return solver, nlp

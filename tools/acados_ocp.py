@@ -102,7 +102,8 @@ def build(build_dir: Path, name: str = "planar"):
     o.qp_solver_cond_N = lay.N
     o.hpipm_mode = str(s["hpipm_mode"]).upper()
     o.qp_solver_iter_max = int(s["hpipm_iter_max"])
-    o.qp_solver_tol_stat = o.qp_solver_tol_eq = o.qp_solver_tol_ineq = o.qp_solver_tol_comp = float(s["hpipm_tol"])
+    o.qp_solver_tol_stat = o.qp_solver_tol_eq = o.qp_solver_tol_ineq = float(s["hpipm_tol"])
+    o.qp_solver_tol_comp = float(s["hpipm_tol_comp"])
     o.qp_solver_warm_start = 0
     o.print_level = 0
     build_dir.mkdir(parents=True, exist_ok=True)

@@ -94,3 +94,29 @@ def test_gather_patch_refuses_an_unknown_call():
         patch_gathers(_HPIPM_FN + "  casadi_project(a, b, c);\n}\n")
     with pytest.raises(PatchError, match="no casadi_project"):
         patch_gathers(_HPIPM_FN + "  x = 1;\n}\n")
+
+
+def test_real_boxes_in_freshly_generated_c(tmp_path):
+    """Patch 7: HPIPM boxes only the bounded variables (x_0 pinned in full); patch 8's override is there."""
+    pytest.importorskip("casadi")
+    from ecu import layout as L
+    lay = L.layout("lin-bicycle")
+    idxbx, idxbu = codegen.real_boxes(lay)
+    assert idxbx[0] == list(range(lay.nx)) and idxbx[1] == [0, 6] and idxbx[lay.N] == [0, 6]
+    assert idxbu[1] == [0, 1] and idxbu[lay.N] == []
+    src = codegen.generate_c("lin-bicycle", tmp_path).read_text()
+    n = lay.N
+    assert f"static const int hil_nbx[] = {{{lay.nx}, " + ", ".join(["2"] * n) + "};" in src
+    assert "p.nbx = hil_nbx;" in src and "p.nbu = hil_nbu;" in src and "p.nbx = nx;" not in src
+    assert "d_qp->lam_x[offset+d->hidxbx[i][k]]" in src
+    assert "void hil_qp_set_tol(double tol, int iter_max)" in src
+
+
+def test_real_boxes_refuses_unordered_indices_and_missing_anchors():
+    from ecu.codegen_patch import patch_real_boxes, patch_tolerance_override
+    with pytest.raises(ValueError, match="rise"):
+        patch_real_boxes("", [[0, 2, 1]], [[]])
+    with pytest.raises(PatchError, match="real boxes"):
+        patch_real_boxes("int main(void) {\n}\n", [[0]], [[]])
+    with pytest.raises(PatchError, match="tolerance override"):
+        patch_tolerance_override("  p.infinity = 1;\n")

@@ -1,7 +1,10 @@
 """The SQP real-time iteration split into its preparation (C `prep`) and feedback (C `qp`)
 phases (ecu.ocp.rti_functions, ecu.controller):
-- on one snapshot, prepare + feedback is exactly one step of CasADi's sqpmethod (interpreted),
-  cycle after cycle of a closed loop against the plant model;
+- on one snapshot, prepare + feedback is one step of CasADi's sqpmethod (interpreted), cycle
+  after cycle of a closed loop against the plant model: the same step to 1e-6 with both QPs
+  solved tightly (the generated QP boxes only the bounded variables, CasADi's all of them
+  with +-1e8 stand-ins, so at the working tolerance their IPM paths stop at different points;
+  ecu/codegen_patch.py patch 7);
 - each call of a generated function writes its own answer (the generated QP uses the caller's
   pointer arrays as scratch and once overwrote our bound output pointers, so from the second
   call on the step went elsewhere: the closed-loop test caught it);
@@ -21,16 +24,31 @@ def test_prepare_plus_feedback_is_one_sqpmethod_step_over_a_closed_loop(controll
     pytest.importorskip("casadi")
     from ecu.ocp import sqp_rti_solver
     from tools.closed_loop import _load_plant
-    ctrl, (solver, _) = controllers[name], sqp_rti_solver(name)
+    tight = 1e-8                          # HPIPM reaches 1e-8 in ~8 iterations, not 1e-9 (max iterations)
+    ctrl, (solver, _) = controllers[name], sqp_rti_solver(name, qp_tol=tight)
     sim, info = _load_plant("nominal")
     ctrl.reset()
-    c = ctrl._c
+    c, lay = ctrl._c, ctrl.layout
     for k in range(12):
         st = sim.measurement(k)
-        res = ctrl.solve(st, info)
+        res = ctrl.solve(st, info)        # the loop runs on the working tolerance
         assert res.ok
+        c.set_qp_tolerance(tight, 100)    # the same prepared QP again, solved tightly
+        try:
+            rc, status, _, _ = c.run_qp()
+        finally:
+            c.set_qp_tolerance()
+        assert rc == 0 and status == 0
         ref = solver(x0=c.w0, p=c.p, lbx=c.lbx, ubx=c.ubx, lbg=c.lbg, ubg=c.ubg)
-        np.testing.assert_allclose(c.x, np.array(ref["x"]).ravel(), rtol=0, atol=1e-9)
+        assert solver.stats()["success"] or solver.stats()["return_status"] == "Maximum_Iterations_Exceeded"
+        x, x_ref = c.w0 + c.dw, np.array(ref["x"]).ravel()
+        # the road-wheel angle plan (the command) to 1e-6 rad; all of w (rad, m, kN m, kN m/s) to 2e-4:
+        # the rates are the QP's flattest directions (measured at 1e-8: steering rates up to 2.5e-6 rad/s,
+        # brake rates 9.3e-5 kN m/s apart, both QPs 1.6e-3 from qpOASES's active-set answer); a wrong box
+        # or bound moves them far more
+        steer = [lay.x_index(j) + 6 for j in range(lay.N + 1)]
+        np.testing.assert_allclose(x[steer], x_ref[steer], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(x, x_ref, rtol=0, atol=2e-4)
         angle, tb = ctrl.command(1)
         sim.set_command(angle, tb)
         for _ in range(35):
