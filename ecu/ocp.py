@@ -191,9 +191,10 @@ def rti_functions(name: str, veh: Vehicle | None = None, tun: Tuning | None = No
       HPIPM on the stage-wise QP, after the tick; the measured x_0 enters only as the bounds
       of the first block of dw (x_0 - w_0 on both sides).
     cost_gradient(w, p) -> grad: the prep's gradient alone, for a newer p at the tick.
-    One prep + one qp with w_0 = x_0 is exactly one full step of the sqpmethod solver below
-    (no line search), which tests/ecu/test_rti.py checks; the new multipliers are lam_a and
-    lam_x (delta form).
+    One prep + one qp with w_0 = x_0 is one full step of the sqpmethod solver below (no line
+    search) on the same QP; the generated qp boxes only the bounded variables (ecu/codegen_patch.py
+    patch 7), so the two agree to the QP tolerance, which tests/ecu/test_rti.py checks with both
+    solved tightly; the new multipliers are lam_a and lam_x (delta form).
     """
     from ecu.stagewise import prep_functions  # it builds on this module's stage terms
     tun = tun or load_tuning()
