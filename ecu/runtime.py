@@ -12,7 +12,7 @@ One cycle k in real time (ecu/runners.py RealTimeRunner.cycle), tick_k = t0 + k 
                            command), none seen yet -> INIT
                  solve     open the output slot, post the feedback to the  RealTimeRunner.solve, ecu/worker.py,
                            solver thread, wait for it until the deadline   ecu/controller.py (solve_c, finish)
-  tick + 2.15 ms command   the solver thread sends a feasible command at   ecu/output.py (OutputSlot.deliver)
+  tick + 1.8 ms  command   the solver thread sends a feasible command at   ecu/output.py (OutputSlot.deliver)
                            the send slot, or at once when later (ACTIVE)
   tick + 10 ms   deadline  close the slot; late -> deadline miss, refused  EcuRuntime._judge, EcuRuntime._command
                            -> solver failure: the next step of the last
@@ -52,12 +52,14 @@ from ecu.runners import LockstepRunner, RealTimeRunner
 from ecu.worker import Injection, Outcome, SolverWorker
 
 SEND_DEADLINE_S = 0.010          # a new solution must be ready 10 ms after the tick, else fallback
-SEND_SLOT_S = 0.00215            # commands ready earlier leave at tick + 2.15 ms (a fixed output instant). It has to cover a
-                                 # speculation miss, the feedback at the tick: the 2.2 ms of the timing-bench runs (slot 1.8 /
-                                 # 2.2 / 2.5 ms: latency p99 median 2.11 / 2.47-2.52 / 2.68 ms, period p99 dev median 0.50 /
-                                 # 0.25-0.38 / 0.26 ms) less what the stage-wise cost gradient and the QP gathers took off it
-                                 # (hil solver-bench replay, min of 5 per step: 0.463 -> 0.411 ms median, 0.561 -> 0.519 p90,
-                                 # cost gradient 0.019 -> 0.005 ms, together ~0.06 ms at p50 and p90): the margin kept, 0.05 ms earlier
+SEND_SLOT_S = 0.0018             # commands ready earlier leave at tick + 1.8 ms (a fixed output instant). It has to cover a
+                                 # speculation miss, the feedback at the tick. Timing-bench runs with the all-box QP: slot 1.8 /
+                                 # 2.15 / 2.2 / 2.5 ms gave latency p99 2.11-2.16 / 2.32 / 2.47-2.52 / 2.68 ms, period p99 dev
+                                 # 0.36-0.50 / - / 0.25-0.38 / 0.26 ms. The real-box QP (ecu/codegen_patch.py patch 7) took
+                                 # 0.06 / 0.08 / 0.12 ms off the feedback's p50 / p90 / p99 (hil solver-bench replay, min of 5
+                                 # per step, 657 steps of three scenarios, both libraries interleaved: 0.569 -> 0.508,
+                                 # 0.807 -> 0.729, 1.057 -> 0.932 ms), so 1.8 ms now has about the margin ~1.9 ms had
+                                 # (not yet measured with hil timing-bench)
 PREFETCH_LEAD_S = 0.0045         # the RTI preparation phase this long before the tick (0: off, both phases after it)
 SPECULATE_LEAD_S = 0.002         # the feedback phase ahead on the latest snapshot, kept if still the latest at the tick (0: off)
 RESPECULATE_STOP_S = 0.001       # ... and again on each newer snapshot until this long before the tick (then wait_next's spin)
