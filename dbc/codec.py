@@ -37,7 +37,7 @@ DUPLICATE_WITHIN_PERIODS = 0.5
 # "resync to the sender producing a consistent stream"; a second sender interleaves and never gets there)
 RESYNC_JUMP_FRAMES = 3
 # Rejection kinds, in the order the checks run (conflict: dbc.integrity).
-REJECT_KINDS = ("unknown_id", "dlc", "crc", "conflict", "counter_repeated", "counter_jump", "range")
+REJECT_KINDS = ("unknown_id", "dlc", "crc", "conflict", "counter_repeated", "counter_jump", "range", "early")
 
 
 class ContractError(Exception):
@@ -181,12 +181,16 @@ class _RxState:
     newcomer: int | None = None                   # counter of the last frame refused as a jump
     newcomer_run: int = 0                         # refused jumps in a row that follow each other
     interleaved: bool = False                     # the followed stream gave a frame since the last refused jump
+    rhythm: integrity.Rhythm | None = None        # arrival phase (the messages whose rhythm is checked)
 
 
 class Receiver:
     """Validates every received frame; keeps the latest good values per message."""
 
-    def __init__(self, contract: Contract | None = None, accept: tuple | None = None, clock=time.monotonic):
+    def __init__(self, contract: Contract | None = None, accept: tuple | None = None, clock=time.monotonic,
+                 rhythm: tuple = ()):
+        """`rhythm`: messages whose frames are refused when they come before their slot (dbc.integrity.Rhythm;
+        real time only: in lockstep a sender runs as fast as its peer lets it)."""
         self.contract = contract or load_contract()
         self.accept = set(accept) if accept else set(self.contract.specs)
         self.clock = clock
@@ -195,7 +199,8 @@ class Receiver:
         self.resyncs = 0             # counters taken afresh after a gap longer than the window
         self.duplicates = 0          # identical copies of the frame accepted last (redundant transmission), not used
         self.conflicts = integrity.ConflictLog()
-        self._state = {name: _RxState() for name in self.accept}
+        self.intruders = integrity.ConflictLog()     # early frames: a second sender, refused, the followed stream intact
+        self._state = {name: _RxState(rhythm=integrity.Rhythm() if name in rhythm else None) for name in self.accept}
 
     @property
     def rejected_total(self) -> int:
@@ -214,6 +219,7 @@ class Receiver:
         state = self._state[spec.name]
         counter = None
         advance = 0
+        resynced = False
         now = self.clock() if now is None else now
         if spec.data_id is not None:
             if not e2e.check(spec.data_id, data):
@@ -234,6 +240,7 @@ class Receiver:
                 # or a forged stream does); after twice the window, any frame
                 if 0 < e2e.counter_delta(state.counter, counter) <= round(gap / period) + 1 or gap > 2 * COUNTER_WINDOW_PERIODS * period:
                     self.resyncs += 1
+                    resynced = True
                     state.recent.clear()
                     state.newcomer = None
                 else:
@@ -276,6 +283,7 @@ class Receiver:
                         state.counter_fail = min(state.counter_fail + 1, RX_COUNTER_FAIL_LIMIT)
                         return None
                     self.resyncs += 1
+                    resynced = True
                     state.recent.clear()
                     state.newcomer, state.newcomer_run, delta = None, 0, 0
                 advance = delta
@@ -284,6 +292,13 @@ class Receiver:
             value = values[signal.name]
             if not signal.minimum - 1e-9 <= value <= signal.maximum + 1e-9:
                 self.rejected["range"] += 1
+                return None
+        if state.rhythm is not None and counter is not None and spec.cycle_time_s:
+            if resynced:
+                state.rhythm.reset()
+            if state.rhythm.early(state.position + advance, now, spec.cycle_time_s):
+                self.rejected["early"] += 1            # before its slot: not the followed sender (dbc.integrity)
+                self.intruders.note(spec.name, "early", now)
                 return None
         state.counter = counter
         state.interleaved = True
@@ -324,4 +339,6 @@ class Receiver:
     def stats(self) -> dict:
         return {"rejected": dict(self.rejected), "rejected_total": self.rejected_total, "lost_frames": self.lost_frames,
                 "resyncs": self.resyncs, "duplicates": self.duplicates, "conflicts": self.conflicts.stats(),
+                "intruders": self.intruders.stats(),
+                "rhythm_reanchors": sum(s.rhythm.reanchors for s in self._state.values() if s.rhythm is not None),
                 "accepted": {name: state.frames_ok for name, state in self._state.items()}}

@@ -15,13 +15,27 @@ Conflict (a counted reject kind of the receiver):
   after that stream has been silent for the counter window (dbc.codec.COUNTER_WINDOW_PERIODS).
   A conflict lasts until none was seen for CONFLICT_CLEAR_S.
 
+Rhythm (real time only, the messages a receiver is told to watch): a periodic sender never sends a
+frame before its slot. The slot of a frame is the earliest arrival phase (reception time - stream
+position x period) of the last RHYTHM_WINDOW_FRAMES frames accepted (a frame a little early counts at the
+slot: the slot never moves earlier, so frames slipping in within the tolerance cannot walk it), plus its
+position x period; a
+frame that would continue the stream but arrives more than RHYTHM_EARLY_PERIODS of a period before
+its slot is not the followed sender's (judged once RHYTHM_MIN_FRAMES gave the phase): refused as `early` and counted as an intruder (not a conflict:
+the followed stream stays intact and is not held). A sender that pre-empts every counter (sends
+counter + 1 right after the genuine frame) is refused that way, and the genuine frame, at its slot,
+is taken. RHYTHM_REANCHOR_FRAMES early frames in a row that follow each other with nothing of the
+followed stream between them are the same sender at a new phase (it caught up after being late, or
+restarted its schedule): followed from the last of them. A forger interleaves with the genuine
+stream and never gets there.
+
 Plausibility: a state sample must agree with the last accepted one (position against speed x
 time, yaw against yaw rate, steering angle against its rate limit), within the tolerances below;
 a jump is rejected and counted.
 """
 
 import math
-from collections import Counter
+from collections import Counter, deque
 
 from dbc.contract import VehicleState
 from dbc.limits import ROAD_WHEEL_RATE_MAX_RADPS
@@ -29,6 +43,13 @@ from dbc.limits import ROAD_WHEEL_RATE_MAX_RADPS
 CONFLICT_WINDOW_PERIODS = 8      # a counter value seen again within half its 16-value cycle: a second sender
 CONFLICT_CLEAR_S = 0.2           # a conflict is over when none was seen for this long
 CONFLICT_FAULT_S = 0.35          # the ECU holds on its plan this long (10 cycles) under a conflict, then FAULT
+
+RHYTHM_WINDOW_FRAMES = 64       # the slot is the earliest phase of this many accepted frames (0.64 s of VEH_*, 2.24 s of commands):
+                                # it moves later only when all of them were late
+RHYTHM_EARLY_PERIODS = 0.25     # a frame more than this many periods before its slot is early (2.5 ms VEH_*, 8.75 ms commands)
+RHYTHM_MIN_FRAMES = 4           # judged once this many frames gave the phase (a sender's first frames may be late)
+RHYTHM_REANCHOR_FRAMES = 3      # early frames in a row, following each other, alone: the sender's new phase (within the
+                                # receiver's forward counter window of 3, dbc.codec.COUNTER_MAX_DELTA)
 
 # plausibility tolerances: sensor noise (plant/params noise_*: 0.02 m, 0.001 rad, 0.0005 rad, 3 sigma),
 # signal quantisation (x 2 mm) and the trapezoidal integration error over the sample gap, with room
@@ -50,6 +71,39 @@ def payload_conflict(previous, data: bytes, position: int, now: float, window_s:
     counter steps (a lockstep run goes through 16 values faster than 16 periods) and in time."""
     return (previous is not None and position - previous[1] < CONFLICT_WINDOW_PERIODS and now - previous[2] <= window_s
             and bytes(previous[0]) != bytes(data))
+
+
+class Rhythm:
+    """The arrival phase of one followed stream; `early` judges a frame that would continue it."""
+
+    def __init__(self):
+        self.phases = deque(maxlen=RHYTHM_WINDOW_FRAMES)   # reception time - position x period of accepted frames
+        self.reanchors = 0
+        self._early_run = 0
+        self._early_last = None           # stream position of the last early frame
+
+    def reset(self) -> None:
+        """A resynchronised stream (a gap, a new sender): no phase known yet."""
+        self.phases.clear()
+        self._early_run, self._early_last = 0, None
+
+    def early(self, position: int, now: float, period_s: float) -> bool:
+        """True: a frame at stream `position` received at `now` came before its slot (refuse it).
+        False: on time or late (it moves the phase), or the sender's new phase (re-anchored)."""
+        phase = now - position * period_s
+        if len(self.phases) >= RHYTHM_MIN_FRAMES and phase < min(self.phases) - RHYTHM_EARLY_PERIODS * period_s:
+            follows = self._early_last is not None and position == self._early_last + 1
+            self._early_run = self._early_run + 1 if follows else 1
+            self._early_last = position
+            if self._early_run < RHYTHM_REANCHOR_FRAMES:
+                return True
+            self.reanchors += 1
+            self.reset()
+        self._early_run, self._early_last = 0, None
+        # a frame a little before the slot is taken but does not move the phase earlier: frames slipping in
+        # just within the tolerance (a forger that was late) cannot walk the slot towards a forged stream
+        self.phases.append(phase if len(self.phases) < RHYTHM_MIN_FRAMES else max(phase, min(self.phases)))
+        return False
 
 
 class ConflictLog:

@@ -30,7 +30,8 @@ class InputMonitor:
         self.clock = clock
         self.receiver = Receiver(accept=messages.STATE_MESSAGES + messages.SCENARIO_MESSAGES
                                  + (messages.PLANT_STATUS_MESSAGE, messages.STATE_AUTH, messages.SCENARIO_AUTH,
-                                    messages.PLANT_STATUS_AUTH), clock=clock)
+                                    messages.PLANT_STATUS_AUTH), clock=clock,
+                                 rhythm=() if lockstep else messages.STATE_MESSAGES)   # early VEH_* frames: an intruder
         # SecOC profile on: only frames of verified samples reach the receiver (and so the NMPC);
         # an unauthenticated or stale sample is a missing one (fallback / FAULT as for a lost sample)
         self.secure = secoc.process_input((messages.STATE_AUTH, messages.SCENARIO_AUTH, messages.PLANT_STATUS_AUTH))
@@ -90,7 +91,8 @@ class InputMonitor:
                 self._new_state.notify_all()     # a lockstep ECU waiting for a sample learns of the end at once
             return
         state = self._states.feed(name, values, counter, now)
-        if state is not None and not self.plausibility.check(state, now, self.conflict(now) is not None):
+        contested = self.conflict(now) is not None or self.receiver.intruders.active(now, messages.STATE_MESSAGES) is not None
+        if state is not None and not self.plausibility.check(state, now, contested):   # no re-anchor to an intruder
             return                           # an implausible jump: counted, not used
         if state is not None:
             with self._new_state:

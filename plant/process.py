@@ -51,7 +51,8 @@ class PlantProcess:
         self.time_dilation = time_dilation   # wall seconds per simulated second (emulated guests: > 1)
         self.silence = (silence_at_s, silence_at_s + silence_for_s) if silence_at_s is not None else None
         self.packer = Packer()
-        self.receiver = Receiver(accept=messages.COMMAND_MESSAGES + messages.ECU_TELEMETRY_MESSAGES + (messages.COMMAND_AUTH,))
+        self.receiver = Receiver(accept=messages.COMMAND_MESSAGES + messages.ECU_TELEMETRY_MESSAGES + (messages.COMMAND_AUTH,),
+                                 rhythm=() if lockstep else messages.COMMAND_MESSAGES)   # early commands: an intruder (dbc.integrity)
         # SecOC profile on: commands reach the assembler (and the gate) only from verified samples
         self.secure = secoc.process_input((messages.COMMAND_AUTH,))
         self.commands = messages.tolerant_command_assembler(ECU_CYCLE_S, wall_clock=not lockstep)
@@ -215,7 +216,9 @@ class PlantProcess:
         # hold the car at its initial state (published, not integrated) until the ECU is up
         deadline = time.monotonic() + self.wait_for_ecu_s
         waited = 0
+        last_wait_publish = None
         while not self._ecu_seen.is_set() and time.monotonic() < deadline and not self.stop_requested:
+            last_wait_publish = time.monotonic()
             self.publish_state()
             if waited % round(SCENARIO_PERIOD_S / STATE_PERIOD_S) == 0:
                 self.publish_scenario()
@@ -227,6 +230,8 @@ class PlantProcess:
         sim_steps_per_tick = TICK_S / self.sim.dt_s
         dil = self.time_dilation
         tick_wall = TICK_S * dil
+        if last_wait_publish is not None:      # the first sample of the run no earlier than the waiting rhythm's next
+            time.sleep(max(0.0, last_wait_publish + STATE_PERIOD_S * dil - time.monotonic()))   # (dbc.integrity.Rhythm)
         t0 = time.monotonic()
         self.t0_monotonic = t0
         k = 0

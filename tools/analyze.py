@@ -124,7 +124,8 @@ def analyze(trace_path, dbc_path=None, truth_path=None, plots_dir=None, warmup_s
         "definitions": DEFINITIONS, "notes": notes, "plots": [],
     }
     trust = integrity(decoded)
-    result.update(integrity=trust["integrity"], kpis_trusted=trust["kpis_trusted"], integrity_evidence=trust["evidence"])
+    result.update(integrity=trust["integrity"], integrity_contained=trust["contained"], kpis_trusted=trust["kpis_trusted"],
+                  integrity_evidence=trust["evidence"])
     if trust["note"]:
         notes.insert(0, trust["note"])
     for key in CONTROL_KEYS:

@@ -83,7 +83,7 @@ def test_every_kind_of_bad_frame_is_refused_and_counted_one_by_one():
     assert rx.feed(_raw_steer(-0.3 - 2e-5, counter=6), now=0.0) is None                     # 2 LSB below it
     rx.rejected["range"] -= 1
     assert rx.stats() == {"rejected": dict(rx.rejected), "rejected_total": 14, "lost_frames": 2, "resyncs": 0,
-                          "duplicates": 2, "conflicts": {}, "accepted": {"ECU_STEER_CMD": 3}}
+                          "duplicates": 2, "conflicts": {}, "intruders": {}, "rhythm_reanchors": 0, "accepted": {"ECU_STEER_CMD": 3}}
 
 
 def test_range_edges_are_inside_and_the_clock_is_used_when_no_time_is_given():

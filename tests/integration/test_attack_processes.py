@@ -1,7 +1,8 @@
 """Issue #12 on real processes and the real loopback bus: with the SecOC profile on, an attacker
 process on the same bus (without the key) gets no forged command applied and no forged state used,
 the genuine stream verifies, and `hil analyze --key-file` counts the attack as authentication
-failures. Real time, ~12 s per case."""
+failures. Without keys, forged commands that pre-empt the ECU's are refused by the rhythm rule.
+Real time, ~12 s per case."""
 
 import json
 
@@ -42,3 +43,16 @@ def test_secure_forged_state_is_never_used(tmp_path):
     assert (row["integrity"], row["detected"]) == ("ok", True)
     details = json.loads((tmp_path / "runs" / "forge_state" / "ecu.json").read_text())["samples"]["secoc"]
     assert details["failures"]["unauthenticated"] > 300
+
+
+def test_keyless_forged_brake_and_steer_commands_are_refused_as_early_and_the_lane_change_goes_on(tmp_path):
+    """Without keys: the forger answers every genuine command with the next cycle's, ramping to full lock
+    and front-left brake. Its commands come before their slot in the ECU's rhythm: the plant's receiver
+    refuses them as `early` (dbc.integrity.Rhythm), the gate applies the ECU's commands only, the lane
+    change happens, and the run is marked suspect (detected and contained)."""
+    row = attack.run_case("forge_brake_steer", False, tmp_path)
+    assert row["ok"], row["error"]
+    assert row["injected"] > 200 and row["forged_applied"] == 0 and row["collision"] is False
+    assert (row["integrity"], row["detected"]) == ("suspect", True)
+    plant = json.loads((tmp_path / "runs" / "forge_brake_steer" / "plant.json").read_text())
+    assert plant["rx"]["rejected"]["early"] > 200 and plant["gate"]["timeouts"] == 0

@@ -66,22 +66,42 @@ def test_a_replay_of_154_command_frames_20_cycles_ahead_does_not_freeze_steering
     assert steer["period_ms_mean"] == pytest.approx(35.0, abs=0.5)                    # replayed frames not in the timing
 
 
-def test_forged_state_pre_empting_the_counters_holds_the_ecu_then_faults_it_with_the_cause_and_it_recovers(tmp_path):
-    """A forger answers every genuine VEH_* frame with one a counter ahead and 30 m back, for 0.6 s.
-    The ECU's receiver flags the conflict, the plausibility check refuses the jump; the ECU holds on
-    its plan, goes to FAULT after CONFLICT_FAULT_S with the cause, and is ACTIVE again after the
-    attack. `hil analyze` marks the run failed (a conflict longer than 0.35 s)."""
-    from dbc.integrity import CONFLICT_FAULT_S
+def _forge_state(tmp_path, lag_s):
     port = free_port()
     result = {}
     session = threading.Thread(target=lambda: result.update(
         run_session(f"loopback:{port}", _short(tmp_path, 4.0), "planar", tmp_path / "run")))
     session.start()
     forger = subprocess.run([sys.executable, "-m", "tests.integration.forge_state_attacker", "--bus", f"loopback:{port}",
-                             "--start-s", "1.5", "--for-s", "0.6"],
+                             "--start-s", "1.5", "--for-s", "0.6", "--lag-s", str(lag_s)],
                             capture_output=True, text=True, timeout=180, cwd=Path(__file__).parent.parent.parent)
     session.join(180)
     assert forger.returncode == 0, (forger.stdout, forger.stderr[-2000:])
+    return result, json.loads(forger.stdout.strip().splitlines()[-1])
+
+
+def test_forged_state_pre_empting_the_counters_at_once_is_refused_as_early_and_the_ecu_keeps_solving(tmp_path):
+    """A forger answers every genuine VEH_* frame at once with one a counter ahead and 30 m back, for
+    0.6 s. Each forged frame comes before its slot in the plant's rhythm: the ECU's receiver refuses
+    it as `early` and takes the genuine frame at its slot, so the ECU keeps solving on the genuine
+    state (no hold, no FAULT) and `hil analyze` marks the run suspect, contained."""
+    result, sent = _forge_state(tmp_path, 0.0)
+    ecu = result["ecu"]
+    assert ecu["rx"]["rejected"]["early"] > 0.8 * sent["sent_frames"], (ecu["rx"], sent)
+    assert ecu["fault_cycles"] == 0 and ecu["final_mode"] == "ACTIVE", ecu["mode_changes"]
+    r = analyze(result["trace"], truth_path=result["truth"])
+    assert r["integrity"] == "suspect" and r["integrity_contained"] is True and r["kpis_trusted"] is False
+    assert r["collision"] is False
+
+
+def test_forged_state_pre_empting_just_before_the_genuine_slot_holds_the_ecu_then_faults_it_with_the_cause(tmp_path):
+    """The same forger 8 ms after each genuine frame (2 ms before the next one's slot, within the
+    rhythm's tolerance): the receivers cannot tell the two senders apart. The ECU's receiver flags the
+    conflict, the plausibility check refuses the jump; the ECU holds on its plan, goes to FAULT after
+    CONFLICT_FAULT_S with the cause, and is ACTIVE again after the attack. `hil analyze` marks the run
+    failed (a conflict longer than 0.35 s)."""
+    from dbc.integrity import CONFLICT_FAULT_S
+    result, _ = _forge_state(tmp_path, 0.008)
     ecu = result["ecu"]
     assert ecu["rx"]["rejected"]["conflict"] > 50 and ecu["samples"]["implausible"] > 0
     held = ecu["held_cycles"]["conflict"]
@@ -89,4 +109,4 @@ def test_forged_state_pre_empting_the_counters_holds_the_ecu_then_faults_it_with
     assert ecu["fault_cause"].startswith("conflicting VEH_") and ecu["fault_cycles"] > 0   # ... FAULT with the cause
     assert ecu["mode_changes"][-1][1] == "ACTIVE" and ecu["final_mode"] == "ACTIVE"      # and back after the attack
     r = analyze(result["trace"], truth_path=result["truth"])
-    assert r["integrity"] == "failed" and r["kpis_trusted"] is False
+    assert r["integrity"] == "failed" and r["integrity_contained"] is False and r["kpis_trusted"] is False

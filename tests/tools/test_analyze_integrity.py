@@ -18,8 +18,9 @@ def _log(tmp_path, name, messages):
     return synth_mod.write_log(tmp_path / f"{name}.log", sorted(messages, key=lambda m: m.timestamp))
 
 
-def _forged_state(msg: can.Message) -> can.Message:
-    """The same VEH frame with x - 30 m (VEH_POSE) or vx - 5 m/s (the rest), counter + 1, a valid CRC."""
+def _forged_state(msg: can.Message, after_s: float = 0.003) -> can.Message:
+    """The same VEH frame with x - 30 m (VEH_POSE) or vx - 5 m/s (the rest), counter + 1, a valid CRC,
+    `after_s` after the genuine frame."""
     spec = C.by_id[msg.arbitration_id]
     values = C.decode_raw(msg.arbitration_id, bytes(msg.data))
     counter = (int(values.pop("alive_counter")) + 1) % 16
@@ -27,7 +28,7 @@ def _forged_state(msg: can.Message) -> can.Message:
     if spec.name == "VEH_POSE":
         values["x"] = max(values["x"] - 30.0, 0.0)
     out = Packer(C).pack(spec.name, values, counter=counter, saturate=True)
-    out.timestamp = msg.timestamp + 0.003
+    out.timestamp = msg.timestamp + after_s
     return out
 
 
@@ -56,16 +57,29 @@ def test_a_bad_crc_flood_does_not_pollute_the_command_timing(tmp_path, synth):
     assert r["integrity"] == "ok"                    # bad CRCs are refused faults, not a second consistent sender
 
 
-def test_forged_state_with_counter_pre_emption_is_detected_and_the_kpis_are_not_trusted(tmp_path, synth):
+def test_forged_state_pre_empting_right_after_the_genuine_frame_is_refused_as_early_and_contained(tmp_path, synth):
     forged = [_forged_state(m) for m in synth.messages if m.arbitration_id in VEH and 2.0 <= m.timestamp < 4.0]
     r = analyze(_log(tmp_path, "forged", synth.messages + forged))
     ev = r["integrity_evidence"]
+    assert ev["early_frames"] > 0.95 * len(forged) and ev["conflicts"] < 0.05 * len(forged)     # the rhythm rule
+    assert ev["implausible_jumps"] == 0 and "VEH_POSE" in ev["intruded_messages"]
+    assert r["integrity"] == "suspect" and r["integrity_contained"] is True and r["kpis_trusted"] is False
+    assert r["notes"][0].startswith("integrity suspect") and "contained" in r["notes"][0]
+    assert "cannot be trusted" in r["notes"][0]
+    text = format_summary(r)
+    assert text.startswith("INTEGRITY SUSPECT") and "NOT TRUSTED" in text                # no silent "no collision"
+
+
+def test_forged_state_pre_empting_just_before_the_genuine_slot_cannot_be_told_apart_and_fails(tmp_path, synth):
+    # 9 ms after the genuine frame, 1 ms before the next one's slot: within the rhythm's tolerance
+    forged = [_forged_state(m, 0.009) for m in synth.messages if m.arbitration_id in VEH and 2.0 <= m.timestamp < 4.0]
+    r = analyze(_log(tmp_path, "forged", synth.messages + forged))
+    ev = r["integrity_evidence"]
     assert ev["conflicts"] > 100 and ev["implausible_jumps"] > 0 and "VEH_POSE" in ev["conflicting_messages"]
-    assert r["integrity"] == "failed" and r["kpis_trusted"] is False          # two senders for 2 s
+    assert r["integrity"] == "failed" and r["integrity_contained"] is False and r["kpis_trusted"] is False
     assert ev["conflict_longest_s"] > 1.5
     assert r["notes"][0].startswith("integrity failed") and "cannot be trusted" in r["notes"][0]
-    text = format_summary(r)
-    assert text.startswith("INTEGRITY FAILED") and "NOT TRUSTED" in text                 # no silent "no collision"
+    assert format_summary(r).startswith("INTEGRITY FAILED")
 
 
 def test_a_short_forged_burst_is_suspect_and_a_stream_running_ahead_is_counter_divergence(tmp_path, synth):

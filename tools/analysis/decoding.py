@@ -1,6 +1,8 @@
 """Decoding a trace for `hil analyze`: every frame through the receive checks the ECU and the
 plant use (dbc.codec.Receiver, the frame timestamps as the clock); state samples, scenario
-announcements and command pairs assembled as dbc.messages does for both processes."""
+announcements and command pairs assembled as dbc.messages does for both processes. The receive
+checks include the rhythm rule of real-time receivers (dbc.integrity.Rhythm) when the trace is of a
+real-time run (`realtime_trace`)."""
 
 from dataclasses import dataclass, field
 
@@ -9,7 +11,7 @@ import numpy as np
 from dbc.codec import Receiver
 from dbc.contract import ScenarioInfo, VehicleState
 from dbc.integrity import PlausibilityFilter
-from dbc.messages import STATE_MESSAGES, Command, command_assembler, scenario_assembler, state_assembler
+from dbc.messages import COMMAND_MESSAGES, STATE_MESSAGES, Command, command_assembler, scenario_assembler, state_assembler
 from tools.dbc_report import frame_bits_worst_case
 
 
@@ -40,6 +42,30 @@ class DecodedTrace:
         return (self.t_last or 0.0) - (self.t_first or 0.0)
 
 
+REALTIME_SAMPLE_FRACTION = 0.7     # real time: VEH_TIME samples this many periods apart in plant steps (lockstep: one per ECU cycle)
+
+
+def realtime_trace(frames, contract) -> bool:
+    """True when the trace is of a real-time run: consecutive VEH_TIME samples one state period of plant
+    steps apart (10), not one ECU cycle (35, lockstep). An iterator (not a list) is taken as lockstep."""
+    if not isinstance(frames, (list, tuple)):
+        return False
+    spec = contract.spec("VEH_TIME")
+    steps, dt = [], None
+    for msg in frames:
+        if msg.arbitration_id == spec.frame_id and not msg.is_error_frame and len(msg.data or b"") == spec.length:
+            values = contract.decode_raw(spec.frame_id, bytes(msg.data))
+            steps.append(values["plant_step"])
+            dt = dt or values["plant_dt"]
+            if len(steps) > 200:
+                break
+    deltas = [b - a for a, b in zip(steps, steps[1:]) if b > a]
+    if not deltas or not dt:
+        return False
+    median = float(np.median(deltas)) * dt
+    return spec.cycle_time_s * REALTIME_SAMPLE_FRACTION <= median <= spec.cycle_time_s / REALTIME_SAMPLE_FRACTION
+
+
 def decode(frames, contract) -> DecodedTrace:
     """Validate and decode every frame; assemble state samples, scenario and commands."""
     t0 = None
@@ -48,7 +74,8 @@ def decode(frames, contract) -> DecodedTrace:
             t0 = msg.timestamp
             break
     t0 = t0 or 0.0
-    receiver = Receiver(contract, clock=lambda: 0.0)
+    rhythm = STATE_MESSAGES + COMMAND_MESSAGES if realtime_trace(frames, contract) else ()
+    receiver = Receiver(contract, clock=lambda: 0.0, rhythm=rhythm)
     states, scenarios, commands = state_assembler(), scenario_assembler(), command_assembler()
     plausibility = PlausibilityFilter()          # as the ECU does: an implausible state sample is not used
     out = DecodedTrace(t0=t0)
@@ -70,7 +97,8 @@ def decode(frames, contract) -> DecodedTrace:
         name, values, counter = accepted
         out.accepted_times.setdefault(name, []).append(t)
         sample = states.feed(name, values, counter)
-        if sample is not None and plausibility.check(sample, t, receiver.conflict(t, STATE_MESSAGES) is not None):
+        contested = receiver.conflict(t, STATE_MESSAGES) is not None or receiver.intruders.active(t, STATE_MESSAGES) is not None
+        if sample is not None and plausibility.check(sample, t, contested):
             out.states.append((t, sample))
         info = scenarios.feed(name, values, counter)
         if info is not None:

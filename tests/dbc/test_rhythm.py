@@ -1,0 +1,93 @@
+"""The rhythm rule (dbc.integrity.Rhythm, docs/can-contract.md §3.2): a frame before its slot is an
+intruder's; a sender that caught up is followed again after RHYTHM_REANCHOR_FRAMES early frames."""
+
+import pytest
+
+from dbc import integrity, messages
+from dbc.codec import Packer, Receiver
+from dbc.limits import ECU_CYCLE_S
+
+PERIOD = 0.010
+TOL = integrity.RHYTHM_EARLY_PERIODS * PERIOD          # 2.5 ms for the 10 ms VEH_* frames
+
+
+def _dyn(packer, counter, vx):
+    return packer.pack("VEH_DYN", {"vx": vx, "vy": 0.0, "yaw_rate": 0.0}, counter=counter % 16)
+
+
+def test_on_time_and_late_frames_pass_and_one_before_its_slot_by_more_than_the_tolerance_does_not():
+    r = integrity.Rhythm()
+    for k in range(integrity.RHYTHM_MIN_FRAMES - 1):
+        assert not r.early(-3 + k, (-3 + k) * PERIOD, PERIOD)
+    assert not r.early(0, 0.0, PERIOD)                  # the phase: 0
+    assert not r.early(1, 0.010 + 0.004, PERIOD)        # 4 ms late
+    assert not r.early(2, 0.020, PERIOD)
+    assert r.early(3, 0.030 - TOL - 1e-4, PERIOD)       # just beyond the tolerance before its slot
+    assert not r.early(3, 0.030 - TOL + 1e-4, PERIOD)   # just within it: taken, but the slot does not move earlier ...
+    assert r.early(4, 0.040 - TOL - 1e-4, PERIOD)       # ... so frames slipping in cannot walk it towards a forger
+
+
+def test_a_sender_pre_empting_every_counter_is_refused_and_the_genuine_stream_followed():
+    rx, p = Receiver(rhythm=("VEH_DYN",)), Packer()
+    taken = []
+    for k in range(50):
+        t = k * PERIOD + (0.003 if k % 7 == 3 else 0.0)    # the genuine sender, now and then 3 ms late
+        got = rx.feed(_dyn(p, k, 25.0), now=t)
+        taken.append(got is not None)
+        if k >= 5:                                         # the forger: counter + 1, 1 ms after the genuine frame
+            assert rx.feed(_dyn(p, k + 1, 5.0), now=t + 0.001) is None
+    assert all(taken) and rx.latest("VEH_DYN")["vx"] == pytest.approx(25.0)
+    assert rx.rejected["early"] == 45 and rx.rejected["conflict"] == 0
+    assert rx.stats()["intruders"] == {"VEH_DYN": {"early": 45}}
+    assert rx.conflict(49 * PERIOD, messages.STATE_MESSAGES) is None    # an intruder refused is not a conflict to hold on
+    assert rx.intruders.active(49 * PERIOD) is not None
+
+
+def test_without_the_rule_the_same_forger_takes_the_counters_and_the_genuine_frames_conflict():
+    rx, p = Receiver(), Packer()                           # lockstep / the rule off: as before
+    for k in range(20):
+        rx.feed(_dyn(p, k, 25.0), now=k * PERIOD)
+        rx.feed(_dyn(p, k + 1, 5.0), now=k * PERIOD + 0.001)
+    assert rx.rejected["conflict"] == 19 and rx.rejected["early"] == 0
+    assert rx.latest("VEH_DYN")["vx"] == pytest.approx(5.0)
+
+
+def test_a_sender_that_was_late_and_catches_up_is_followed_after_the_reanchor_frames():
+    rx, p = Receiver(rhythm=("VEH_DYN",)), Packer()
+    for k in range(20):                                    # 6 ms late for a while, then on time (shift 6 ms earlier)
+        rx.feed(_dyn(p, k, 25.0), now=k * PERIOD + 0.006)
+    got = [rx.feed(_dyn(p, k, 26.0), now=k * PERIOD) is not None for k in range(20, 30)]
+    n = integrity.RHYTHM_REANCHOR_FRAMES
+    assert got == [False] * (n - 1) + [True] * (10 - n + 1)
+    assert rx.rejected["early"] == n - 1 and rx.stats()["rhythm_reanchors"] == 1 and rx.lost_frames == n - 1
+
+
+def test_a_first_frame_late_does_not_cost_the_next_ones():
+    r = integrity.Rhythm()
+    assert not r.early(0, 0.020, PERIOD)                # 20 ms late (the first cycle of a starting sender)
+    assert not any(r.early(k, k * PERIOD, PERIOD) for k in range(1, 20))
+
+
+def test_a_gap_resync_anchors_the_rhythm_anew():
+    rx, p = Receiver(rhythm=("VEH_DYN",)), Packer()
+    for k in range(10):
+        assert rx.feed(_dyn(p, k, 25.0), now=k * PERIOD)
+    # silent for 0.5 s, then a sender at another phase (a restart): taken, and its next frames too
+    t = 0.6 + 0.004
+    assert rx.feed(_dyn(p, 3, 25.0), now=t) and rx.resyncs == 1
+    assert all(rx.feed(_dyn(p, 3 + j, 25.0), now=t + j * PERIOD) for j in range(1, 10))
+    assert rx.rejected_total == 0
+
+
+def test_commands_early_by_most_of_a_cycle_are_refused_even_after_a_late_ecu_cycle():
+    rx, p = Receiver(accept=messages.COMMAND_MESSAGES, rhythm=messages.COMMAND_MESSAGES), Packer()
+    refused = 0
+    for k in range(30):
+        t = k * ECU_CYCLE_S + (0.009 if k % 5 == 4 else 0.0)    # a solve at the 10 ms deadline now and then
+        for f in messages.transmitted_command_frames(p, messages.Command(k, 0.0, (0.0,) * 4)):
+            rx.feed(f, now=t)
+        if k >= 3:
+            for f in messages.command_frames(p, messages.Command(k + 1, -0.1, (400.0, 0.0, 0.0, 0.0))):
+                refused += rx.feed(f, now=t + 0.001) is None
+    assert refused == 2 * 27 and rx.rejected["early"] == 2 * 27 and rx.rejected["conflict"] == 0
+    assert rx.stats()["accepted"]["ECU_STEER_CMD"] == 30 and rx.duplicates == 60
