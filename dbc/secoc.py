@@ -21,6 +21,7 @@ import hmac
 import itertools
 import os
 import secrets
+import time
 from collections import Counter
 from pathlib import Path
 
@@ -259,6 +260,19 @@ class SecureInput:
 def process_input(verify: tuple) -> SecureInput | None:
     """The verifying filter of this process's inputs when the profile is on, else None."""
     return SecureInput(_PROCESS_KEY, verify) if _PROCESS_KEY is not None else None
+
+
+def receive_loop(bus, secure: SecureInput | None, handle, stopped, clock=time.monotonic, timeout_s: float = 0.1) -> None:
+    """A process's receive loop until `stopped()`: each frame to `handle(frame, reception time)`; with the
+    profile on (`secure`), only the frames of verified samples, released when their authenticator came."""
+    recv = bus.recv
+    while not stopped():
+        frame = recv(timeout_s)
+        if frame is None:
+            continue
+        now = clock()
+        for passed in (secure.feed(frame) if secure is not None else (frame,)):
+            handle(passed, now)
 
 
 def process_signer() -> Signer | None:

@@ -71,14 +71,7 @@ class InputMonitor:
             self._new_state.notify_all()
 
     def _receive(self):
-        recv, secure = self.bus.recv, self.secure
-        while not self._stop:
-            frame = recv(0.1)
-            if frame is None:
-                continue
-            now = self.clock()
-            for passed in (secure.feed(frame) if secure is not None else (frame,)):
-                self._receive_frame(passed, now)
+        secoc.receive_loop(self.bus, self.secure, self._receive_frame, lambda: self._stop, self.clock)
 
     def _receive_frame(self, frame, now):
         accepted = self.receiver.feed(frame, now=now)

@@ -94,13 +94,7 @@ class PlantProcess:
                 print(f"plant: {self.error}", file=sys.stderr, flush=True)
 
     def _receive(self):
-        while not self.stop_requested:
-            frame = self.bus.recv(0.1)
-            if frame is None:
-                continue
-            now = time.monotonic()
-            for passed in (self.secure.feed(frame) if self.secure is not None else (frame,)):
-                self._receive_frame(passed, now)
+        secoc.receive_loop(self.bus, self.secure, self._receive_frame, lambda: self.stop_requested)
 
     def _receive_frame(self, frame, now):
         accepted = self.receiver.feed(frame, now=now)

@@ -170,3 +170,28 @@ def test_every_frame_of_the_sample_followed_by_a_forged_one_still_verifies():
     forged = messages.state_frames(plain, _state(40, x=-30.0), 1e-3, 4)
     mixed = [f for pair in zip(genuine[:6], forged) for f in pair]       # the forged frame is always the newest
     assert _feed_all(sec, mixed) == [] and len(sec.feed(genuine[6])) == 6 and sec.failures["mac"] == 0
+
+
+class _ListBus:
+    """Unit-test stand-in for a bus: hands out the given frames (None between them), then nothing."""
+
+    def __init__(self, frames):
+        self.frames = list(frames)
+
+    def recv(self, timeout):
+        return self.frames.pop(0) if self.frames else None
+
+
+def test_receive_loop_passes_every_frame_without_the_profile_and_only_verified_samples_with_it():
+    genuine = _sample(_signed_packer(), 1)                          # six VEH frames and VEH_AUTH
+    forged = _sample(_signed_packer(bytes(16)), 2)                  # another key
+    got, t = [], iter(range(100))
+    bus = _ListBus([None] + genuine + forged)
+    secoc.receive_loop(bus, None, lambda f, now: got.append((f.arbitration_id, now)), lambda: not bus.frames,
+                       clock=lambda: next(t))
+    assert [g[0] for g in got] == [f.arbitration_id for f in genuine + forged] and got[0][1] == 0   # each with its time
+    got.clear()
+    bus = _ListBus(genuine + forged)
+    sec = secoc.SecureInput(KEY, (messages.STATE_AUTH,))
+    secoc.receive_loop(bus, sec, lambda f, now: got.append(f.arbitration_id), lambda: not bus.frames)
+    assert got == [f.arbitration_id for f in genuine[:-1]]          # the verified sample's frames only
