@@ -61,6 +61,7 @@ PLAUSIBLE_STEER_MARGIN = 1.5     # steering change within rate limit x dt x this
 PLAUSIBLE_STEER_RAD = 0.005      # ... this (noise, quantisation)
 PLAUSIBLE_MAX_DT_S = 0.2         # a sample more than this (sim time) after the last one, or before it, is a jump
 PLAUSIBLE_ANCHOR_GAP_S = 0.2     # ... unless the stream was silent this long (receive clock): then it anchors anew
+                                 # (not while a conflict or an intruder is active: it would anchor on the forger)
 PLAUSIBLE_REANCHOR_SAMPLES = 5   # this many rejected samples in a row, consistent among themselves, with no
                                  # conflict active: the state really moved (a new scenario), follow it
 
@@ -115,9 +116,17 @@ class ConflictLog:
         self.episodes = 0                 # conflict episodes begun (any message)
         self.longest_s = 0.0              # the longest episode seen
         self._episode = {}                # message -> [first, last] time of the current episode
+        self.longest_by = {}              # (message, kind) -> the longest episode of that kind alone
+        self._kind_episode = {}
 
     def note(self, name: str, kind: str, now: float) -> None:
         self.counts[(name, kind)] += 1
+        kep = self._kind_episode.get((name, kind))
+        if kep is None or now - kep[1] > self.clear_s:
+            self._kind_episode[(name, kind)] = [now, now]
+        else:
+            kep[1] = now
+            self.longest_by[(name, kind)] = max(self.longest_by.get((name, kind), 0.0), now - kep[0])
         ep = self._episode.get(name)
         if ep is None or now - ep[1] > self.clear_s:
             self._episode[name] = [now, now]
@@ -141,6 +150,36 @@ class ConflictLog:
         for (name, kind), n in sorted(self.counts.items()):
             out.setdefault(name, {})[kind] = n
         return out
+
+
+class ConflictJudge:
+    """Whether the ECU can tell the senders apart under a conflict on the state stream. Told apart: a
+    sample was refused as implausible (the other sender's do not follow the trusted chain) less than
+    CONFLICT_CLEAR_S ago; then the ECU keeps solving on the samples that follow its chain. Not told
+    apart (no such refusal, e.g. both senders plausible): the conflict holds the ECU, and FAULT after
+    CONFLICT_FAULT_S of it (counted from when it stopped being told apart)."""
+
+    def __init__(self):
+        self.told_apart_s = None          # the last implausible refusal under a conflict or an intruder
+        self.unresolved_longest_s = 0.0
+        self.told_apart_checks = 0        # checks that found a conflict told apart
+
+    def refused(self, now: float) -> None:
+        self.told_apart_s = now
+
+    def unresolved(self, conflict, now: float):
+        """`conflict` (duration_s, cause) from the receiver, or None -> the same, shortened to the time not
+        told apart, or None when there is none or it is told apart."""
+        if conflict is None:
+            return None
+        if self.told_apart_s is not None and now - self.told_apart_s <= CONFLICT_CLEAR_S:
+            self.told_apart_checks += 1
+            return None
+        duration = conflict[0]
+        if self.told_apart_s is not None:
+            duration = min(duration, now - self.told_apart_s - CONFLICT_CLEAR_S)
+        self.unresolved_longest_s = max(self.unresolved_longest_s, duration)
+        return duration, conflict[1]
 
 
 def implausibility(prev: VehicleState, new: VehicleState) -> str | None:
@@ -174,7 +213,7 @@ class PlausibilityFilter:
         self._candidates = []             # rejected samples in a row that follow each other
 
     def check(self, state: VehicleState, now: float, conflict: bool = False) -> bool:
-        if self.last is None or now - self.last[1] > PLAUSIBLE_ANCHOR_GAP_S:
+        if self.last is None or (now - self.last[1] > PLAUSIBLE_ANCHOR_GAP_S and not conflict):   # not anew on a forger
             self._accept(state, now)
             return True
         reason = implausibility(self.last[0], state)

@@ -10,8 +10,9 @@ handed out only with the scenario announced for its own frame, never with anothe
 
 Integrity (dbc.integrity): a state sample that does not follow the last one (position, yaw,
 steering) is not used and counted; `conflict(now)` tells the runtime that a second sender is at
-work on the VEH_* stream (the runtime then holds on its plan, and goes to FAULT after
-dbc.integrity.CONFLICT_FAULT_S)."""
+work on the VEH_* stream and its samples cannot be told apart from ours by plausibility
+(dbc.integrity.ConflictJudge; the runtime then holds on its plan, and goes to FAULT after
+dbc.integrity.CONFLICT_FAULT_S). Told apart, the ECU solves on the samples that follow its chain."""
 
 import sys
 import threading
@@ -40,6 +41,7 @@ class InputMonitor:
         self._states = messages.tolerant_state_assembler(period_s, wall_clock=not lockstep)
         self._scenarios = messages.scenario_assembler()
         self.plausibility = integrity.PlausibilityFilter()
+        self.judge = integrity.ConflictJudge()
         self._lock = threading.Lock()
         self._new_state = threading.Condition(self._lock)
         self.state = None            # latest VehicleState
@@ -84,9 +86,13 @@ class InputMonitor:
                 self._new_state.notify_all()     # a lockstep ECU waiting for a sample learns of the end at once
             return
         state = self._states.feed(name, values, counter, now)
-        contested = self.conflict(now) is not None or self.receiver.intruders.active(now, messages.STATE_MESSAGES) is not None
-        if state is not None and not self.plausibility.check(state, now, contested):   # no re-anchor to an intruder
-            return                           # an implausible jump: counted, not used
+        if state is not None:
+            contested = (self.receiver.conflict(now, messages.STATE_MESSAGES) is not None
+                         or self.receiver.intruders.active(now, messages.STATE_MESSAGES) is not None)
+            if not self.plausibility.check(state, now, contested):   # no re-anchor to an intruder
+                if contested:
+                    self.judge.refused(now)  # the other sender's sample does not follow ours: told apart
+                return                       # an implausible jump: counted, not used
         if state is not None:
             with self._new_state:
                 if state.frame_seq != self._frame:     # a re-base: the other frames' scenarios are history
@@ -125,12 +131,13 @@ class InputMonitor:
             return self.state, self.snapshots, self._scenario_of_state()
 
     def conflict(self, now: float):
-        """(duration_s, cause) of a conflict on the state stream still active at `now`, or None."""
-        return self.receiver.conflict(now, messages.STATE_MESSAGES)
+        """(duration_s, cause) of a conflict on the state stream still active at `now` that plausibility
+        does not tell apart (dbc.integrity.ConflictJudge), or None."""
+        return self.judge.unresolved(self.receiver.conflict(now, messages.STATE_MESSAGES), now)
 
     def assembly_stats(self) -> dict:
         """The sample assembler's counts; with the SecOC profile its verification counts; the snapshot log."""
-        return {**self._states.stats(), **self.plausibility.stats(),
+        return {**self._states.stats(), **self.plausibility.stats(), "conflict_told_apart_checks": self.judge.told_apart_checks,
                 "secoc": self.secure.stats() if self.secure is not None else None, "snapshot_log": self.snapshot_log.tolist()}
 
     @property

@@ -91,3 +91,29 @@ def test_commands_early_by_most_of_a_cycle_are_refused_even_after_a_late_ecu_cyc
                 refused += rx.feed(f, now=t + 0.001) is None
     assert refused == 2 * 27 and rx.rejected["early"] == 2 * 27 and rx.rejected["conflict"] == 0
     assert rx.stats()["accepted"]["ECU_STEER_CMD"] == 30 and rx.duplicates == 60
+
+
+# --- the ECU's judge of a state conflict (dbc.integrity.ConflictJudge) --------------------------
+def test_a_conflict_is_told_apart_while_the_other_senders_samples_are_refused_as_implausible():
+    j = integrity.ConflictJudge()
+    assert j.unresolved(None, 1.0) is None
+    assert j.unresolved((0.1, "c"), 1.0) == (0.1, "c")                 # no refusal seen: not told apart
+    j.refused(1.0)
+    assert j.unresolved((0.3, "c"), 1.0 + integrity.CONFLICT_CLEAR_S) is None       # told apart: solve on
+    d, _ = j.unresolved((0.5, "c"), 1.0 + integrity.CONFLICT_CLEAR_S + 0.05)         # refusals stopped 0.2 s ago ...
+    assert d == pytest.approx(0.05)                                    # ... counted from then, not the episode start
+    assert j.told_apart_checks == 1 and j.unresolved_longest_s == pytest.approx(0.1)
+
+
+def test_the_plausibility_filter_does_not_anchor_anew_on_a_forger_after_a_gap_under_a_conflict():
+    from dbc.contract import VehicleState
+
+    def st(step, x):
+        return VehicleState(plant_step=step, sim_time_s=step * 1e-3, vx_mps=25.0, vy_mps=0.0, yaw_rate_radps=0.0,
+                            yaw_rad=0.0, x_m=x, y_m=0.0, road_wheel_angle_rad=0.0, brake_torque_nm=(0.0,) * 4,
+                            wheel_speed_radps=(80.0,) * 4, ax_mps2=0.0, ay_mps2=0.0, drive_torque_nm=0.0)
+    f = integrity.PlausibilityFilter()
+    assert f.check(st(0, 0.0), 0.0)
+    late = integrity.PLAUSIBLE_ANCHOR_GAP_S + 0.05
+    assert not f.check(st(250, 6.25 - 30.0), late, conflict=True)       # the forger's, after a gap: refused
+    assert f.check(st(250, 6.25 - 30.0), late + 0.01, conflict=False)   # no conflict: a silence anchors anew

@@ -78,7 +78,8 @@ def test_forged_state_pre_empting_just_before_the_genuine_slot_cannot_be_told_ap
     assert ev["conflicts"] > 100 and ev["implausible_jumps"] > 0 and "VEH_POSE" in ev["conflicting_messages"]
     assert r["integrity"] == "failed" and r["integrity_contained"] is False and r["kpis_trusted"] is False
     assert ev["conflict_longest_s"] > 1.5
-    assert r["notes"][0].startswith("integrity failed") and "cannot be trusted" in r["notes"][0]
+    assert ev["state_lost_under_attack_s"] > 1.5          # every genuine frame lost, every forged sample refused
+    assert r["notes"][0].startswith("integrity failed") and "not contained" in r["notes"][0]
     assert format_summary(r).startswith("INTEGRITY FAILED")
 
 

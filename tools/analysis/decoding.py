@@ -10,7 +10,7 @@ import numpy as np
 
 from dbc.codec import Receiver
 from dbc.contract import ScenarioInfo, VehicleState
-from dbc.integrity import PlausibilityFilter
+from dbc.integrity import ConflictJudge, PlausibilityFilter
 from dbc.messages import COMMAND_MESSAGES, STATE_MESSAGES, Command, command_assembler, scenario_assembler, state_assembler
 from tools.dbc_report import frame_bits_worst_case
 
@@ -35,6 +35,9 @@ class DecodedTrace:
     receiver: dict = field(default_factory=dict)                               # Receiver.stats()
     conflict_longest_s: float = 0.0                                            # longest conflict episode
     conflict_episodes: int = 0
+    state_conflict_unresolved_s: float = 0.0   # longest state conflict plausibility did not tell apart
+    command_payload_conflict_s: float = 0.0    # longest run of two commands with one counter (the gate cannot tell)
+    state_lost_contested_s: float = 0.0        # longest time without a usable state sample under a conflict or intruder
     plausibility: dict = field(default_factory=dict)                           # PlausibilityFilter.stats()
 
     @property
@@ -78,6 +81,7 @@ def decode(frames, contract) -> DecodedTrace:
     receiver = Receiver(contract, clock=lambda: 0.0, rhythm=rhythm)
     states, scenarios, commands = state_assembler(), scenario_assembler(), command_assembler()
     plausibility = PlausibilityFilter()          # as the ECU does: an implausible state sample is not used
+    judge = ConflictJudge()
     out = DecodedTrace(t0=t0)
     by_id = contract.by_id
     for msg in frames:
@@ -97,9 +101,16 @@ def decode(frames, contract) -> DecodedTrace:
         name, values, counter = accepted
         out.accepted_times.setdefault(name, []).append(t)
         sample = states.feed(name, values, counter)
-        contested = receiver.conflict(t, STATE_MESSAGES) is not None or receiver.intruders.active(t, STATE_MESSAGES) is not None
-        if sample is not None and plausibility.check(sample, t, contested):
-            out.states.append((t, sample))
+        conflict = receiver.conflict(t, STATE_MESSAGES)
+        contested = conflict is not None or receiver.intruders.active(t, STATE_MESSAGES) is not None
+        if contested and out.states:          # the genuine stream lost under the attack (the ECU: stale, FAULT)
+            out.state_lost_contested_s = max(out.state_lost_contested_s, t - out.states[-1][0])
+        if sample is not None:
+            if plausibility.check(sample, t, contested):
+                out.states.append((t, sample))
+            elif contested:
+                judge.refused(t)             # told apart, as the ECU judges it (dbc.integrity.ConflictJudge)
+        judge.unresolved(conflict, t)
         info = scenarios.feed(name, values, counter)
         if info is not None:
             out.scenarios.append((t, info))
@@ -116,6 +127,8 @@ def decode(frames, contract) -> DecodedTrace:
             out.ecu_ref.append((t, values))
     out.receiver = receiver.stats()
     out.conflict_longest_s, out.conflict_episodes = receiver.conflicts.longest_s, receiver.conflicts.episodes
+    out.state_conflict_unresolved_s = judge.unresolved_longest_s
+    out.command_payload_conflict_s = max([receiver.conflicts.longest_by.get((n, "payload"), 0.0) for n in COMMAND_MESSAGES])
     out.plausibility = plausibility.stats()
     return out
 
