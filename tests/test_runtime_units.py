@@ -382,3 +382,53 @@ def test_the_input_monitor_refuses_an_implausible_sample_and_reports_a_conflict(
     assert stats["implausible"] == 1 and stats["by_reason"] == {"position": 1}
     assert monitor.receiver.rejected["conflict"] >= 1
     assert monitor.conflict(0.07) is not None and monitor.conflict(0.07 + 0.3) is None
+
+
+def test_the_input_monitor_keeps_the_genuine_samples_under_a_conflict_it_tells_apart_by_plausibility():
+    """A forger 30 m back: its frames early (refused by the rhythm) or, when it was late itself, slipping
+    in first (the genuine frame then conflicts). Its samples are refused as implausible while the
+    conflict is active, so the conflict is told apart (dbc.integrity.ConflictJudge): conflict() reports
+    none, and the genuine samples that follow the chain are the snapshot."""
+    import time as _time
+
+    from dbc import messages
+    from dbc.codec import Packer
+    from dbc.contract import VehicleState
+    from ecu.inputs import InputMonitor
+
+    def state(k, x):
+        return VehicleState(plant_step=10 * k, sim_time_s=0.01 * k, vx_mps=25.0, vy_mps=0.0, yaw_rate_radps=0.0, yaw_rad=0.0,
+                            x_m=x, y_m=0.0, road_wheel_angle_rad=0.0, brake_torque_nm=(0.0,) * 4,
+                            wheel_speed_radps=(80.0,) * 4, ax_mps2=0.0, ay_mps2=0.0, drive_torque_nm=0.0)
+
+    packer, now = Packer(), [0.0]
+    frames = []
+    for k in range(12):
+        t = 0.01 * k
+        if k in (6, 9):                                               # the forger slipped in: 1 ms before the slot
+            frames += [(t - 0.001, f) for f in messages.state_frames(packer, state(k, 0.25 * k - 30.0), 1e-3, k)]
+        frames += [(t, f) for f in messages.state_frames(packer, state(k, 0.25 * k), 1e-3, k)]
+        if k >= 6:                                                    # ... else right after the genuine frame: early
+            frames += [(t + 0.001, f) for f in messages.state_frames(packer, state(k + 1, 0.25 * k - 30.0), 1e-3, k + 1)]
+
+    class Bus:
+        def recv(self, timeout):
+            if not frames:
+                _time.sleep(0.01)
+                return None
+            now[0], f = frames.pop(0)
+            return f
+
+    monitor = InputMonitor(Bus(), clock=lambda: now[0])
+    monitor.start()
+    deadline = _time.monotonic() + 2
+    while frames and _time.monotonic() < deadline:
+        _time.sleep(0.01)
+    _time.sleep(0.05)
+    monitor.stop()
+    rx = monitor.receiver
+    assert rx.rejected["conflict"] >= 2 and rx.rejected["early"] >= 6 * 4      # both kinds of the forger's frames
+    assert monitor.assembly_stats()["implausible"] == 2                       # the two slipped samples, not used
+    assert monitor.state.x_m == pytest.approx(0.25 * 11, abs=0.01) and monitor.snapshots == 10
+    assert rx.conflict(0.115, messages.STATE_MESSAGES) is not None             # a conflict, and yet ...
+    assert monitor.conflict(0.115) is None                                     # ... told apart: the ECU solves on
