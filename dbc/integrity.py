@@ -21,7 +21,7 @@ position x period) of the last RHYTHM_WINDOW_FRAMES frames accepted (a frame a l
 slot: the slot never moves earlier, so frames slipping in within the tolerance cannot walk it), plus its
 position x period; a
 frame that would continue the stream but arrives more than RHYTHM_EARLY_PERIODS of a period before
-its slot is not the followed sender's (judged once RHYTHM_MIN_FRAMES gave the phase): refused as `early` and counted as an intruder (not a conflict:
+its slot is not the followed sender's (judged once RHYTHM_MIN_FRAMES spaced frames gave the phase): refused as `early` and counted as an intruder (not a conflict:
 the followed stream stays intact and is not held). A sender that pre-empts every counter (sends
 counter + 1 right after the genuine frame) is refused that way, and the genuine frame, at its slot,
 is taken. RHYTHM_REANCHOR_FRAMES early frames in a row that follow each other with nothing of the
@@ -47,7 +47,9 @@ CONFLICT_FAULT_S = 0.35          # the ECU holds on its plan this long (10 cycle
 RHYTHM_WINDOW_FRAMES = 64       # the slot is the earliest phase of this many accepted frames (0.64 s of VEH_*, 2.24 s of commands):
                                 # it moves later only when all of them were late
 RHYTHM_EARLY_PERIODS = 0.25     # a frame more than this many periods before its slot is early (2.5 ms VEH_*, 8.75 ms commands)
-RHYTHM_MIN_FRAMES = 4           # judged once this many frames gave the phase (a sender's first frames may be late)
+RHYTHM_MIN_FRAMES = 4           # judged once this many frames, each half a period or more after the one before, gave
+                                # the phase (a sender's first frames may be late; a receiver that starts late gets a
+                                # backlog in a burst, each frame less late than the one before)
 RHYTHM_REANCHOR_FRAMES = 3      # early frames in a row, following each other, alone: the sender's new phase (within the
                                 # receiver's forward counter window of 3, dbc.codec.COUNTER_MAX_DELTA)
 
@@ -82,17 +84,20 @@ class Rhythm:
         self.reanchors = 0
         self._early_run = 0
         self._early_last = None           # stream position of the last early frame
+        self._spaced = 0                  # frames that came at least half a period after the one before
+        self._last_s = None               # reception time of the last frame taken
 
     def reset(self) -> None:
         """A resynchronised stream (a gap, a new sender): no phase known yet."""
         self.phases.clear()
         self._early_run, self._early_last = 0, None
+        self._spaced, self._last_s = 0, None
 
     def early(self, position: int, now: float, period_s: float) -> bool:
         """True: a frame at stream `position` received at `now` came before its slot (refuse it).
         False: on time or late (it moves the phase), or the sender's new phase (re-anchored)."""
         phase = now - position * period_s
-        if len(self.phases) >= RHYTHM_MIN_FRAMES and phase < min(self.phases) - RHYTHM_EARLY_PERIODS * period_s:
+        if self._spaced >= RHYTHM_MIN_FRAMES and phase < min(self.phases) - RHYTHM_EARLY_PERIODS * period_s:
             follows = self._early_last is not None and position == self._early_last + 1
             self._early_run = self._early_run + 1 if follows else 1
             self._early_last = position
@@ -103,7 +108,11 @@ class Rhythm:
         self._early_run, self._early_last = 0, None
         # a frame a little before the slot is taken but does not move the phase earlier: frames slipping in
         # just within the tolerance (a forger that was late) cannot walk the slot towards a forged stream
-        self.phases.append(phase if len(self.phases) < RHYTHM_MIN_FRAMES else max(phase, min(self.phases)))
+        settled = self._spaced >= RHYTHM_MIN_FRAMES
+        self.phases.append(max(phase, min(self.phases)) if settled else phase)
+        if self._last_s is None or now - self._last_s >= 0.5 * period_s:
+            self._spaced += 1
+        self._last_s = now
         return False
 
 

@@ -117,3 +117,11 @@ def test_the_plausibility_filter_does_not_anchor_anew_on_a_forger_after_a_gap_un
     late = integrity.PLAUSIBLE_ANCHOR_GAP_S + 0.05
     assert not f.check(st(250, 6.25 - 30.0), late, conflict=True)       # the forger's, after a gap: refused
     assert f.check(st(250, 6.25 - 30.0), late + 0.01, conflict=False)   # no conflict: a silence anchors anew
+
+
+def test_a_backlog_delivered_in_a_burst_at_the_start_does_not_cost_the_frames_after_it():
+    r = integrity.Rhythm()
+    # a receiver that started 200 ms late: 20 frames at once, then the stream on time
+    assert not any(r.early(k, 0.200 + k * 1e-5, PERIOD) for k in range(20))
+    assert not any(r.early(k, k * PERIOD, PERIOD) for k in range(21, 40))
+    assert r.early(40, 40 * PERIOD - 0.005, PERIOD)           # and then judged
