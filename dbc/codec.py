@@ -312,6 +312,11 @@ class Receiver:
         state.frames_ok += 1
         return spec.name, values, counter
 
+    def rhythm_off(self) -> None:
+        """No rhythm rule from here on (a trace found to be of a lockstep run)."""
+        for state in self._state.values():
+            state.rhythm = None
+
     def conflict(self, now: float, names=None):
         """(duration_s, cause) of a conflict still active on `names` (dbc.integrity.ConflictLog), or None."""
         return self.conflicts.active(now, names)

@@ -94,3 +94,27 @@ def test_a_short_forged_burst_is_suspect_and_a_stream_running_ahead_is_counter_d
     assert r["integrity"] == "suspect" and r["kpis_trusted"] is False
     assert r["integrity_evidence"]["counter_divergence"] >= 8 and r["bad_frame_kinds"]["conflict"] >= 8
     assert r["cycles"] > 0 and r["messages"]["ECU_STEER_CMD"]["count"] == len(synth.cmd)   # the genuine ones kept
+
+
+def test_a_lockstep_trace_is_not_judged_by_the_rhythm_and_a_real_time_one_is():
+    from dbc.contract import VehicleState
+    from dbc.messages import state_frames
+    from tools.analysis.decoding import decode
+
+    def trace(step_per_sample, gap_s):
+        packer, out = Packer(C), []
+        for k in range(40):
+            st = VehicleState(plant_step=k * step_per_sample, sim_time_s=k * step_per_sample * 1e-3, vx_mps=25.0, vy_mps=0.0,
+                              yaw_rate_radps=0.0, yaw_rad=0.0, x_m=25.0 * k * step_per_sample * 1e-3, y_m=0.0,
+                              road_wheel_angle_rad=0.0, brake_torque_nm=(0.0,) * 4, wheel_speed_radps=(80.0,) * 4,
+                              ax_mps2=0.0, ay_mps2=0.0, drive_torque_nm=0.0)
+            for f in state_frames(packer, st, 1e-3, k % 16):
+                f.timestamp = 100.0 + min(k, 10) * 0.010 + max(k - 10, 0) * gap_s   # on time, then faster
+                out.append(f)
+        return decode(iter(out), C)
+
+    lockstep = trace(35, 0.002)                     # one sample per ECU cycle, then 2 ms apart on the wall clock
+    assert lockstep.receiver["rejected"]["early"] == 0 and len(lockstep.states) == 40
+    realtime = trace(10, 0.002)                     # the same pace in real time: 5 times too fast, early ...
+    from dbc.integrity import RHYTHM_REANCHOR_FRAMES
+    assert realtime.receiver["rejected"]["early"] == 6 * (RHYTHM_REANCHOR_FRAMES - 1)     # ... until followed anew

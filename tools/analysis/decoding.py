@@ -1,8 +1,8 @@
 """Decoding a trace for `hil analyze`: every frame through the receive checks the ECU and the
 plant use (dbc.codec.Receiver, the frame timestamps as the clock); state samples, scenario
 announcements and command pairs assembled as dbc.messages does for both processes. The receive
-checks include the rhythm rule of real-time receivers (dbc.integrity.Rhythm) when the trace is of a
-real-time run (`realtime_trace`)."""
+checks include the rhythm rule of real-time receivers (dbc.integrity.Rhythm), off when the trace
+turns out to be of a lockstep run (_LockstepProbe)."""
 
 from dataclasses import dataclass, field
 
@@ -18,7 +18,8 @@ from tools.dbc_report import frame_bits_worst_case
 @dataclass
 class DecodedTrace:
     """What the trace holds, on bus time relative to its first frame (t0, an absolute timestamp)."""
-    t0: float = 0.0
+    t0: float | None = 0.0
+    frames: int = 0                                                     # frames read
     frame_times: dict[str, list[float]] = field(default_factory=dict)   # per DBC message, every frame on the wire
     accepted_times: dict[str, list[float]] = field(default_factory=dict)  # ... only those that passed the checks
     unknown_times: list[float] = field(default_factory=list)            # frames of no DBC message
@@ -45,47 +46,47 @@ class DecodedTrace:
         return (self.t_last or 0.0) - (self.t_first or 0.0)
 
 
-REALTIME_SAMPLE_FRACTION = 0.7     # real time: VEH_TIME samples this many periods apart in plant steps (lockstep: one per ECU cycle)
+REALTIME_SAMPLE_S = 0.025     # consecutive VEH_TIME samples at most this far apart in plant time: real time (10 ms,
+                              # or 20-20 ms with a lost one); lockstep publishes one per ECU cycle (35 ms)
 
 
-def realtime_trace(frames, contract) -> bool:
-    """True when the trace is of a real-time run: consecutive VEH_TIME samples one state period of plant
-    steps apart (10), not one ECU cycle (35, lockstep). An iterator (not a list) is taken as lockstep."""
-    if not isinstance(frames, (list, tuple)):
-        return False
-    spec = contract.spec("VEH_TIME")
-    steps, dt = [], None
-    for msg in frames:
-        if msg.arbitration_id == spec.frame_id and not msg.is_error_frame and len(msg.data or b"") == spec.length:
-            values = contract.decode_raw(spec.frame_id, bytes(msg.data))
-            steps.append(values["plant_step"])
-            dt = dt or values["plant_dt"]
-            if len(steps) > 200:
-                break
-    deltas = [b - a for a, b in zip(steps, steps[1:]) if b > a]
-    if not deltas or not dt:
-        return False
-    median = float(np.median(deltas)) * dt
-    return spec.cycle_time_s * REALTIME_SAMPLE_FRACTION <= median <= spec.cycle_time_s / REALTIME_SAMPLE_FRACTION
+class _LockstepProbe:
+    """In the one pass: the first VEH_TIME sample that moves on tells a real-time trace from a lockstep
+    one, before its frame is checked; lockstep turns the receiver's rhythm rule off (dbc.integrity.Rhythm:
+    a lockstep sender runs as fast as its peer lets it)."""
+
+    def __init__(self, contract):
+        self.contract, self.frame_id = contract, contract.spec("VEH_TIME").frame_id
+        self.last_step, self.realtime = None, None
+
+    def see(self, msg, receiver) -> None:
+        if self.realtime is not None or msg.arbitration_id != self.frame_id or len(msg.data or b"") != 8:
+            return
+        values = self.contract.decode_raw(self.frame_id, bytes(msg.data))
+        step = values["plant_step"]
+        if self.last_step is not None and step > self.last_step:
+            self.realtime = (step - self.last_step) * values["plant_dt"] <= REALTIME_SAMPLE_S
+            if not self.realtime:
+                receiver.rhythm_off()
+        self.last_step = step
 
 
 def decode(frames, contract) -> DecodedTrace:
-    """Validate and decode every frame; assemble state samples, scenario and commands."""
-    t0 = None
-    for msg in frames:
-        if msg.timestamp is not None:
-            t0 = msg.timestamp
-            break
-    t0 = t0 or 0.0
-    rhythm = STATE_MESSAGES + COMMAND_MESSAGES if realtime_trace(frames, contract) else ()
-    receiver = Receiver(contract, clock=lambda: 0.0, rhythm=rhythm)
+    """Validate and decode every frame, in one pass over any iterable (reading.iter_trace streams
+    a file); assemble state samples, scenario and commands. Times are relative to the first
+    frame with a timestamp."""
+    receiver = Receiver(contract, clock=lambda: 0.0, rhythm=STATE_MESSAGES + COMMAND_MESSAGES)
+    probe = _LockstepProbe(contract)
     states, scenarios, commands = state_assembler(), scenario_assembler(), command_assembler()
     plausibility = PlausibilityFilter()          # as the ECU does: an implausible state sample is not used
     judge = ConflictJudge()
-    out = DecodedTrace(t0=t0)
+    out = DecodedTrace(t0=None)
     by_id = contract.by_id
     for msg in frames:
-        t = (msg.timestamp or 0.0) - t0
+        out.frames += 1
+        if out.t0 is None and msg.timestamp is not None:
+            out.t0 = msg.timestamp
+        t = (msg.timestamp or 0.0) - (out.t0 or 0.0)
         out.t_first = t if out.t_first is None else min(out.t_first, t)
         out.t_last = t if out.t_last is None else max(out.t_last, t)
         if not msg.is_error_frame:
@@ -95,6 +96,7 @@ def decode(frames, contract) -> DecodedTrace:
             out.frame_times.setdefault(spec.name, []).append(t)
         else:
             out.unknown_times.append(t)
+        probe.see(msg, receiver)
         accepted = receiver.feed(msg, now=t)
         if accepted is None:
             continue
@@ -125,6 +127,7 @@ def decode(frames, contract) -> DecodedTrace:
             out.timing.append((t, values))
         elif name == "ECU_REF":
             out.ecu_ref.append((t, values))
+    out.t0 = out.t0 or 0.0
     out.receiver = receiver.stats()
     out.conflict_longest_s, out.conflict_episodes = receiver.conflicts.longest_s, receiver.conflicts.episodes
     out.state_conflict_unresolved_s = judge.unresolved_longest_s
