@@ -1,7 +1,7 @@
 """A state forger for the real-process test: its own OS process on the live loopback bus. From
 --start-s after it first sees the plant's state for --for-s, it answers every genuine VEH_* frame
 with a forged one --lag-s after it (0: at once): the same message with the counter one ahead
-(pre-empting the genuine next frame) and the pose 30 m back. Prints one JSON line (what it sent)."""
+(pre-empting the genuine next frame) and the pose --dx-m along x (30 m back). Prints one JSON line (what it sent)."""
 
 import argparse
 import json
@@ -21,6 +21,7 @@ def main() -> int:
     ap.add_argument("--for-s", type=float, default=0.6)
     ap.add_argument("--timeout-s", type=float, default=90.0)
     ap.add_argument("--lag-s", type=float, default=0.0, help="send each forged frame this long after the genuine one")
+    ap.add_argument("--dx-m", type=float, default=-30.0, help="the forged pose this far along x from the genuine one")
     args = ap.parse_args()
     port = parse_spec(args.bus).port
     deadline = time.monotonic() + args.timeout_s
@@ -49,7 +50,7 @@ def main() -> int:
             counter = (int(values.pop("alive_counter")) + 1) % 16
             values.pop("crc8")
             if "x" in values:
-                values["x"] = max(values["x"] - 30.0, 0.0)
+                values["x"] = max(values["x"] + args.dx_m, 0.0)
             if args.lag_s > 0:
                 time.sleep(max(0.0, now + args.lag_s - time.monotonic()))
             bus.send(packer.pack(veh[msg.arbitration_id], values, counter=counter, saturate=True))
