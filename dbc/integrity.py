@@ -15,13 +15,27 @@ Conflict (a counted reject kind of the receiver):
   after that stream has been silent for the counter window (dbc.codec.COUNTER_WINDOW_PERIODS).
   A conflict lasts until none was seen for CONFLICT_CLEAR_S.
 
+Rhythm (real time only, the messages a receiver is told to watch): a periodic sender never sends a
+frame before its slot. The slot of a frame is the earliest arrival phase (reception time - stream
+position x period) of the last RHYTHM_WINDOW_FRAMES frames accepted (a frame a little early counts at the
+slot: the slot never moves earlier, so frames slipping in within the tolerance cannot walk it), plus its
+position x period; a
+frame that would continue the stream but arrives more than RHYTHM_EARLY_PERIODS of a period before
+its slot is not the followed sender's (judged once RHYTHM_MIN_FRAMES spaced frames gave the phase): refused as `early` and counted as an intruder (not a conflict:
+the followed stream stays intact and is not held). A sender that pre-empts every counter (sends
+counter + 1 right after the genuine frame) is refused that way, and the genuine frame, at its slot,
+is taken. RHYTHM_REANCHOR_FRAMES early frames in a row that follow each other with nothing of the
+followed stream between them are the same sender at a new phase (it caught up after being late, or
+restarted its schedule): followed from the last of them. A forger interleaves with the genuine
+stream and never gets there.
+
 Plausibility: a state sample must agree with the last accepted one (position against speed x
 time, yaw against yaw rate, steering angle against its rate limit), within the tolerances below;
 a jump is rejected and counted.
 """
 
 import math
-from collections import Counter
+from collections import Counter, deque
 
 from dbc.contract import VehicleState
 from dbc.limits import ROAD_WHEEL_RATE_MAX_RADPS
@@ -29,6 +43,15 @@ from dbc.limits import ROAD_WHEEL_RATE_MAX_RADPS
 CONFLICT_WINDOW_PERIODS = 8      # a counter value seen again within half its 16-value cycle: a second sender
 CONFLICT_CLEAR_S = 0.2           # a conflict is over when none was seen for this long
 CONFLICT_FAULT_S = 0.35          # the ECU holds on its plan this long (10 cycles) under a conflict, then FAULT
+
+RHYTHM_WINDOW_FRAMES = 64       # the slot is the earliest phase of this many accepted frames (0.64 s of VEH_*, 2.24 s of commands):
+                                # it moves later only when all of them were late
+RHYTHM_EARLY_PERIODS = 0.25     # a frame more than this many periods before its slot is early (2.5 ms VEH_*, 8.75 ms commands)
+RHYTHM_MIN_FRAMES = 4           # judged once this many frames, each half a period or more after the one before, gave
+                                # the phase (a sender's first frames may be late; a receiver that starts late gets a
+                                # backlog in a burst, each frame less late than the one before)
+RHYTHM_REANCHOR_FRAMES = 3      # early frames in a row, following each other, alone: the sender's new phase (within the
+                                # receiver's forward counter window of 3, dbc.codec.COUNTER_MAX_DELTA)
 
 # plausibility tolerances: sensor noise (plant/params noise_*: 0.02 m, 0.001 rad, 0.0005 rad, 3 sigma),
 # signal quantisation (x 2 mm) and the trapezoidal integration error over the sample gap, with room
@@ -40,6 +63,7 @@ PLAUSIBLE_STEER_MARGIN = 1.5     # steering change within rate limit x dt x this
 PLAUSIBLE_STEER_RAD = 0.005      # ... this (noise, quantisation)
 PLAUSIBLE_MAX_DT_S = 0.2         # a sample more than this (sim time) after the last one, or before it, is a jump
 PLAUSIBLE_ANCHOR_GAP_S = 0.2     # ... unless the stream was silent this long (receive clock): then it anchors anew
+                                 # (not while a conflict or an intruder is active: it would anchor on the forger)
 PLAUSIBLE_REANCHOR_SAMPLES = 5   # this many rejected samples in a row, consistent among themselves, with no
                                  # conflict active: the state really moved (a new scenario), follow it
 
@@ -52,6 +76,46 @@ def payload_conflict(previous, data: bytes, position: int, now: float, window_s:
             and bytes(previous[0]) != bytes(data))
 
 
+class Rhythm:
+    """The arrival phase of one followed stream; `early` judges a frame that would continue it."""
+
+    def __init__(self):
+        self.phases = deque(maxlen=RHYTHM_WINDOW_FRAMES)   # reception time - position x period of accepted frames
+        self.reanchors = 0
+        self._early_run = 0
+        self._early_last = None           # stream position of the last early frame
+        self._spaced = 0                  # frames that came at least half a period after the one before
+        self._last_s = None               # reception time of the last frame taken
+
+    def reset(self) -> None:
+        """A resynchronised stream (a gap, a new sender): no phase known yet."""
+        self.phases.clear()
+        self._early_run, self._early_last = 0, None
+        self._spaced, self._last_s = 0, None
+
+    def early(self, position: int, now: float, period_s: float) -> bool:
+        """True: a frame at stream `position` received at `now` came before its slot (refuse it).
+        False: on time or late (it moves the phase), or the sender's new phase (re-anchored)."""
+        phase = now - position * period_s
+        if self._spaced >= RHYTHM_MIN_FRAMES and phase < min(self.phases) - RHYTHM_EARLY_PERIODS * period_s:
+            follows = self._early_last is not None and position == self._early_last + 1
+            self._early_run = self._early_run + 1 if follows else 1
+            self._early_last = position
+            if self._early_run < RHYTHM_REANCHOR_FRAMES:
+                return True
+            self.reanchors += 1
+            self.reset()
+        self._early_run, self._early_last = 0, None
+        # a frame a little before the slot is taken but does not move the phase earlier: frames slipping in
+        # just within the tolerance (a forger that was late) cannot walk the slot towards a forged stream
+        settled = self._spaced >= RHYTHM_MIN_FRAMES
+        self.phases.append(max(phase, min(self.phases)) if settled else phase)
+        if self._last_s is None or now - self._last_s >= 0.5 * period_s:
+            self._spaced += 1
+        self._last_s = now
+        return False
+
+
 class ConflictLog:
     """Conflict events per message: when the current episode began and the last one was seen."""
 
@@ -61,9 +125,17 @@ class ConflictLog:
         self.episodes = 0                 # conflict episodes begun (any message)
         self.longest_s = 0.0              # the longest episode seen
         self._episode = {}                # message -> [first, last] time of the current episode
+        self.longest_by = {}              # (message, kind) -> the longest episode of that kind alone
+        self._kind_episode = {}
 
     def note(self, name: str, kind: str, now: float) -> None:
         self.counts[(name, kind)] += 1
+        kep = self._kind_episode.get((name, kind))
+        if kep is None or now - kep[1] > self.clear_s:
+            self._kind_episode[(name, kind)] = [now, now]
+        else:
+            kep[1] = now
+            self.longest_by[(name, kind)] = max(self.longest_by.get((name, kind), 0.0), now - kep[0])
         ep = self._episode.get(name)
         if ep is None or now - ep[1] > self.clear_s:
             self._episode[name] = [now, now]
@@ -87,6 +159,36 @@ class ConflictLog:
         for (name, kind), n in sorted(self.counts.items()):
             out.setdefault(name, {})[kind] = n
         return out
+
+
+class ConflictJudge:
+    """Whether the ECU can tell the senders apart under a conflict on the state stream. Told apart: a
+    sample was refused as implausible (the other sender's do not follow the trusted chain) less than
+    CONFLICT_CLEAR_S ago; then the ECU keeps solving on the samples that follow its chain. Not told
+    apart (no such refusal, e.g. both senders plausible): the conflict holds the ECU, and FAULT after
+    CONFLICT_FAULT_S of it (counted from when it stopped being told apart)."""
+
+    def __init__(self):
+        self.told_apart_s = None          # the last implausible refusal under a conflict or an intruder
+        self.unresolved_longest_s = 0.0
+        self.told_apart_checks = 0        # checks that found a conflict told apart
+
+    def refused(self, now: float) -> None:
+        self.told_apart_s = now
+
+    def unresolved(self, conflict, now: float):
+        """`conflict` (duration_s, cause) from the receiver, or None -> the same, shortened to the time not
+        told apart, or None when there is none or it is told apart."""
+        if conflict is None:
+            return None
+        if self.told_apart_s is not None and now - self.told_apart_s <= CONFLICT_CLEAR_S:
+            self.told_apart_checks += 1
+            return None
+        duration = conflict[0]
+        if self.told_apart_s is not None:
+            duration = min(duration, now - self.told_apart_s - CONFLICT_CLEAR_S)
+        self.unresolved_longest_s = max(self.unresolved_longest_s, duration)
+        return duration, conflict[1]
 
 
 def implausibility(prev: VehicleState, new: VehicleState) -> str | None:
@@ -120,7 +222,7 @@ class PlausibilityFilter:
         self._candidates = []             # rejected samples in a row that follow each other
 
     def check(self, state: VehicleState, now: float, conflict: bool = False) -> bool:
-        if self.last is None or now - self.last[1] > PLAUSIBLE_ANCHOR_GAP_S:
+        if self.last is None or (now - self.last[1] > PLAUSIBLE_ANCHOR_GAP_S and not conflict):   # not anew on a forger
             self._accept(state, now)
             return True
         reason = implausibility(self.last[0], state)

@@ -1,6 +1,8 @@
 """Decoding a trace for `hil analyze`: every frame through the receive checks the ECU and the
 plant use (dbc.codec.Receiver, the frame timestamps as the clock); state samples, scenario
-announcements and command pairs assembled as dbc.messages does for both processes."""
+announcements and command pairs assembled as dbc.messages does for both processes. The receive
+checks include the rhythm rule of real-time receivers (dbc.integrity.Rhythm), off when the trace
+turns out to be of a lockstep run (_LockstepProbe)."""
 
 from dataclasses import dataclass, field
 
@@ -8,8 +10,8 @@ import numpy as np
 
 from dbc.codec import Receiver
 from dbc.contract import ScenarioInfo, VehicleState
-from dbc.integrity import PlausibilityFilter
-from dbc.messages import STATE_MESSAGES, Command, command_assembler, scenario_assembler, state_assembler
+from dbc.integrity import ConflictJudge, PlausibilityFilter
+from dbc.messages import COMMAND_MESSAGES, STATE_MESSAGES, Command, command_assembler, scenario_assembler, state_assembler
 from tools.dbc_report import frame_bits_worst_case
 
 
@@ -34,6 +36,9 @@ class DecodedTrace:
     receiver: dict = field(default_factory=dict)                               # Receiver.stats()
     conflict_longest_s: float = 0.0                                            # longest conflict episode
     conflict_episodes: int = 0
+    state_conflict_unresolved_s: float = 0.0   # longest state conflict plausibility did not tell apart
+    command_payload_conflict_s: float = 0.0    # longest run of two commands with one counter (the gate cannot tell)
+    state_lost_contested_s: float = 0.0        # longest time without a usable state sample under a conflict or intruder
     plausibility: dict = field(default_factory=dict)                           # PlausibilityFilter.stats()
 
     @property
@@ -41,13 +46,40 @@ class DecodedTrace:
         return (self.t_last or 0.0) - (self.t_first or 0.0)
 
 
+REALTIME_SAMPLE_S = 0.025     # consecutive VEH_TIME samples at most this far apart in plant time: real time (10 ms,
+                              # or 20-20 ms with a lost one); lockstep publishes one per ECU cycle (35 ms)
+
+
+class _LockstepProbe:
+    """In the one pass: the first VEH_TIME sample that moves on tells a real-time trace from a lockstep
+    one, before its frame is checked; lockstep turns the receiver's rhythm rule off (dbc.integrity.Rhythm:
+    a lockstep sender runs as fast as its peer lets it)."""
+
+    def __init__(self, contract):
+        self.contract, self.frame_id = contract, contract.spec("VEH_TIME").frame_id
+        self.last_step, self.realtime = None, None
+
+    def see(self, msg, receiver) -> None:
+        if self.realtime is not None or msg.arbitration_id != self.frame_id or len(msg.data or b"") != 8:
+            return
+        values = self.contract.decode_raw(self.frame_id, bytes(msg.data))
+        step = values["plant_step"]
+        if self.last_step is not None and step > self.last_step:
+            self.realtime = (step - self.last_step) * values["plant_dt"] <= REALTIME_SAMPLE_S
+            if not self.realtime:
+                receiver.rhythm_off()
+        self.last_step = step
+
+
 def decode(frames, contract) -> DecodedTrace:
     """Validate and decode every frame, in one pass over any iterable (reading.iter_trace streams
     a file); assemble state samples, scenario and commands. Times are relative to the first
     frame with a timestamp."""
-    receiver = Receiver(contract, clock=lambda: 0.0)
+    receiver = Receiver(contract, clock=lambda: 0.0, rhythm=STATE_MESSAGES + COMMAND_MESSAGES)
+    probe = _LockstepProbe(contract)
     states, scenarios, commands = state_assembler(), scenario_assembler(), command_assembler()
     plausibility = PlausibilityFilter()          # as the ECU does: an implausible state sample is not used
+    judge = ConflictJudge()
     out = DecodedTrace(t0=None)
     by_id = contract.by_id
     for msg in frames:
@@ -64,14 +96,23 @@ def decode(frames, contract) -> DecodedTrace:
             out.frame_times.setdefault(spec.name, []).append(t)
         else:
             out.unknown_times.append(t)
+        probe.see(msg, receiver)
         accepted = receiver.feed(msg, now=t)
         if accepted is None:
             continue
         name, values, counter = accepted
         out.accepted_times.setdefault(name, []).append(t)
         sample = states.feed(name, values, counter)
-        if sample is not None and plausibility.check(sample, t, receiver.conflict(t, STATE_MESSAGES) is not None):
-            out.states.append((t, sample))
+        conflict = receiver.conflict(t, STATE_MESSAGES)
+        contested = conflict is not None or receiver.intruders.active(t, STATE_MESSAGES) is not None
+        if contested and out.states:          # the genuine stream lost under the attack (the ECU: stale, FAULT)
+            out.state_lost_contested_s = max(out.state_lost_contested_s, t - out.states[-1][0])
+        if sample is not None:
+            if plausibility.check(sample, t, contested):
+                out.states.append((t, sample))
+            elif contested:
+                judge.refused(t)             # told apart, as the ECU judges it (dbc.integrity.ConflictJudge)
+        judge.unresolved(conflict, t)
         info = scenarios.feed(name, values, counter)
         if info is not None:
             out.scenarios.append((t, info))
@@ -89,6 +130,8 @@ def decode(frames, contract) -> DecodedTrace:
     out.t0 = out.t0 or 0.0
     out.receiver = receiver.stats()
     out.conflict_longest_s, out.conflict_episodes = receiver.conflicts.longest_s, receiver.conflicts.episodes
+    out.state_conflict_unresolved_s = judge.unresolved_longest_s
+    out.command_payload_conflict_s = max([receiver.conflicts.longest_by.get((n, "payload"), 0.0) for n in COMMAND_MESSAGES])
     out.plausibility = plausibility.stats()
     return out
 
