@@ -188,9 +188,9 @@ class Receiver:
     """Validates every received frame; keeps the latest good values per message."""
 
     def __init__(self, contract: Contract | None = None, accept: tuple | None = None, clock=time.monotonic,
-                 rhythm: tuple = ()):
+                 rhythm: tuple = (), lockstep: bool = False):
         """`rhythm`: messages whose frames are refused when they come before their slot (dbc.integrity.Rhythm;
-        real time only: in lockstep a sender runs as fast as its peer lets it)."""
+        real time only: in lockstep a sender runs as fast as its peer lets it). `lockstep`: see lockstep_mode."""
         self.contract = contract or load_contract()
         self.accept = set(accept) if accept else set(self.contract.specs)
         self.clock = clock
@@ -201,6 +201,9 @@ class Receiver:
         self.conflicts = integrity.ConflictLog()
         self.intruders = integrity.ConflictLog()     # early frames: a second sender, refused, the followed stream intact
         self._state = {name: _RxState(rhythm=integrity.Rhythm() if name in rhythm else None) for name in self.accept}
+        self.copies_any_gap = False
+        if lockstep:
+            self.lockstep_mode()
 
     @property
     def rejected_total(self) -> int:
@@ -251,7 +254,8 @@ class Receiver:
                 delta = e2e.counter_delta(state.counter, counter)
                 if delta == 0:
                     first = state.recent.get(counter)
-                    if first is not None and bytes(data) == first[0] and now - first[2] <= DUPLICATE_WITHIN_PERIODS * (period or 0.0):
+                    if first is not None and bytes(data) == first[0] and (
+                            self.copies_any_gap or now - first[2] <= DUPLICATE_WITHIN_PERIODS * (period or 0.0)):
                         self.duplicates += 1                 # an identical copy: not a fault, not used
                         return None
                     self.rejected["counter_repeated"] += 1
@@ -312,8 +316,12 @@ class Receiver:
         state.frames_ok += 1
         return spec.name, values, counter
 
-    def rhythm_off(self) -> None:
-        """No rhythm rule from here on (a trace found to be of a lockstep run)."""
+    def lockstep_mode(self) -> None:
+        """From here on, frames of a lockstep run (or a trace found to be one): no rhythm rule, and an
+        identical copy of the frame accepted last is a duplicate however late it comes. Wall time says
+        nothing of a lockstep sender's sequence: on a loaded machine the ECU's second command copy
+        reached the bus 86 ms after the first, and was refused as a repeated counter."""
+        self.copies_any_gap = True
         for state in self._state.values():
             state.rhythm = None
 

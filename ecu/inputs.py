@@ -32,7 +32,7 @@ class InputMonitor:
         self.receiver = Receiver(accept=messages.STATE_MESSAGES + messages.SCENARIO_MESSAGES
                                  + (messages.PLANT_STATUS_MESSAGE, messages.STATE_AUTH, messages.SCENARIO_AUTH,
                                     messages.PLANT_STATUS_AUTH), clock=clock,
-                                 rhythm=() if lockstep else messages.STATE_MESSAGES)   # early VEH_* frames: an intruder
+                                 rhythm=() if lockstep else messages.STATE_MESSAGES, lockstep=lockstep)   # early VEH_* frames: an intruder
         # SecOC profile on: only frames of verified samples reach the receiver (and so the NMPC);
         # an unauthenticated or stale sample is a missing one (fallback / FAULT as for a lost sample)
         self.secure = secoc.process_input((messages.STATE_AUTH, messages.SCENARIO_AUTH, messages.PLANT_STATUS_AUTH))

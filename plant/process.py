@@ -52,7 +52,8 @@ class PlantProcess:
         self.silence = (silence_at_s, silence_at_s + silence_for_s) if silence_at_s is not None else None
         self.packer = Packer()
         self.receiver = Receiver(accept=messages.COMMAND_MESSAGES + messages.ECU_TELEMETRY_MESSAGES + (messages.COMMAND_AUTH,),
-                                 rhythm=() if lockstep else messages.COMMAND_MESSAGES)   # early commands: an intruder (dbc.integrity)
+                                 # early commands: an intruder (dbc.integrity)
+                                 rhythm=() if lockstep else messages.COMMAND_MESSAGES, lockstep=lockstep)
         # SecOC profile on: commands reach the assembler (and the gate) only from verified samples
         self.secure = secoc.process_input((messages.COMMAND_AUTH,))
         self.commands = messages.tolerant_command_assembler(ECU_CYCLE_S, wall_clock=not lockstep)

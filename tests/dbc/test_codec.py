@@ -77,6 +77,20 @@ def test_repeated_counter_is_stale_and_a_jump_does_not_switch_streams():
     assert rx.feed(frames[3], now=0.05)                        # ... and the followed stream goes on (#12: no switch)
 
 
+def test_in_lockstep_a_late_identical_copy_is_still_a_copy_and_a_changed_frame_is_not():
+    """Wall time says nothing of a lockstep sender's sequence (a loaded machine held the ECU's second
+    command copy back 86 ms): an identical copy is a duplicate however late; a different payload
+    with the same counter is still refused."""
+    rx = Receiver(CONTRACT, lockstep=True)
+    frames = _frames(3)
+    assert rx.feed(frames[0], now=0.0)
+    assert rx.feed(frames[0], now=0.086) is None and rx.duplicates == 1 and rx.rejected_total == 0
+    changed = can.Message(arbitration_id=frames[0].arbitration_id, data=bytearray(frames[0].data), is_extended_id=False)
+    changed.data[0] ^= 0x01
+    assert rx.feed(changed, now=0.09) is None and rx.rejected_total == 1      # a bad CRC or a repeat: not a copy
+    assert rx.feed(frames[1], now=0.1)
+
+
 def test_counter_hysteresis_invalidates_and_recovers():
     rx = Receiver(CONTRACT)
     frame = _frames(1)[0]

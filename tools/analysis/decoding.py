@@ -52,8 +52,8 @@ REALTIME_SAMPLE_S = 0.025     # consecutive VEH_TIME samples at most this far ap
 
 class _LockstepProbe:
     """In the one pass: the first VEH_TIME sample that moves on tells a real-time trace from a lockstep
-    one, before its frame is checked; lockstep turns the receiver's rhythm rule off (dbc.integrity.Rhythm:
-    a lockstep sender runs as fast as its peer lets it)."""
+    one, before its frame is checked; lockstep puts the receiver in its lockstep mode (no rhythm rule,
+    dbc.integrity.Rhythm: a lockstep sender runs as fast as its peer lets it; late command copies are copies)."""
 
     def __init__(self, contract):
         self.contract, self.frame_id = contract, contract.spec("VEH_TIME").frame_id
@@ -67,7 +67,7 @@ class _LockstepProbe:
         if self.last_step is not None and step > self.last_step:
             self.realtime = (step - self.last_step) * values["plant_dt"] <= REALTIME_SAMPLE_S
             if not self.realtime:
-                receiver.rhythm_off()
+                receiver.lockstep_mode()
         self.last_step = step
 
 
