@@ -11,6 +11,9 @@ Conventions (docs/kpis.md §2 assumptions, MATLAB `stepinfo` defaults):
 - settling time T_s: from t[0] until |y - y_final| stays within 2 % of |A| for good;
 - RMS = sqrt(mean(e^2)); NRMSE = RMS / max|ref| * 100 (percent).
 
+Brake use after the lane change (`brake_after`): the peak brake torque of any wheel from the
+settling instant (trigger sample + T_s) to the end of the trace.
+
 DTC geometry (paper Fig. 5, docs/scenarios.md §2): the lateral distance between the lead
 vehicle's left-rear corner and the SV's right-front corner at the instant the SV's
 right-front corner reaches the lead's rear (x); any overlap of the SV footprint
@@ -254,6 +257,32 @@ def wheel_lock(t, vx, wheel_speed, radius_m: float = WHEEL_RADIUS_M, slip_limit:
         locked_s.append(total)
     return {"events": events, "locked_s": locked_s, "slip_max": [float(v) for v in slip.max(axis=0)] if t.size else [],
             "total_events": int(sum(events))}
+
+
+# --------------------------------------------------------------------------------------------
+# brake use after the manoeuvre
+
+def brake_after(t, brake_torque, t_from) -> dict:
+    """Brake torque from t_from on, of brake_torque (n, 4) [N m] sampled at t [s] (per wheel fl, fr,
+    rl, rr): the peak over all wheels, its wheel and its time after t_from, the largest torque of
+    the last sample, and the peak left-right difference (fl + rl) - (fr + rr), the part that
+    makes a yaw moment. All None when t_from is None (never settled) or after the last sample."""
+    t = np.asarray(t, dtype=float)
+    tb = np.abs(np.asarray(brake_torque, dtype=float).reshape(t.size, -1))
+    out = {"peak_nm": None, "peak_wheel": None, "peak_after_s": None, "end_nm": None, "differential_peak_nm": None,
+           "differential_end_nm": None, "samples": 0}
+    if t_from is None or t.size == 0:
+        return out
+    k = np.flatnonzero(t >= t_from)
+    if k.size == 0:
+        return out
+    w = tb[k]
+    i, j = np.unravel_index(int(np.argmax(w)), w.shape)
+    diff = np.abs(w[:, 0] + w[:, 2] - w[:, 1] - w[:, 3]) if w.shape[1] == 4 else np.zeros(k.size)
+    out.update(peak_nm=float(w[i, j]), peak_wheel=int(j), peak_after_s=float(t[k[i]] - t_from),
+               end_nm=float(w[-1].max()), differential_peak_nm=float(diff.max()),
+               differential_end_nm=float(diff[-1]), samples=int(k.size))
+    return out
 
 
 # --------------------------------------------------------------------------------------------

@@ -87,6 +87,17 @@ def test_required_keys_and_known_control_kpis(clean, synth):
     assert r["scenario"]["set_id"] == 1 and r["scenario"]["speed_set_mps"] == pytest.approx(25.0)
     assert r["control"]["constraints"]["violations"] == 0
     assert r["control"]["ecu_ref_y_dev_max_m"] < 0.2       # ECU_REF follows the rebuilt reference
+    # brakes from the settling instant (trigger sample + T_s) on, to the DBC resolution (1.2 N m front): the synthetic
+    # plant applies (300 max(0, sin t),
+    # 0, 100, 50) N m, the ECU commands (400, 0, 120, 0) N m throughout
+    t_settled = synth.t_state[k0] + settle
+    tail = synth.t_state[synth.t_state >= r["control"]["brake_after_settling"]["t_settled_s"]]
+    assert r["control"]["brake_after_settling"]["t_settled_s"] == pytest.approx(t_settled, abs=2e-3)
+    assert r["brake_after_settling_nm"] == pytest.approx(max(100.0, 300.0 * max(0.0, float(np.max(np.sin(tail))))), abs=1.2)
+    assert r["brake_cmd_after_settling_nm"] == pytest.approx(400.0, abs=1.2)
+    t_end = synth.t_state[-1]
+    assert r["brake_differential_end_nm"] == pytest.approx(300.0 * max(0.0, math.sin(t_end)) + 50.0, abs=1.2)
+    assert r["control"]["brake_after_settling"]["command"]["differential_end_nm"] == pytest.approx(520.0, abs=1.2)
 
 
 def test_known_timing_kpis(clean, synth):

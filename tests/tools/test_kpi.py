@@ -191,3 +191,25 @@ def test_wheel_lock_counts_runs_beyond_the_slip_limit():
     assert out["locked_s"][3] == pytest.approx(0.4, abs=1e-9)
     assert out["total_events"] == 3
     assert out["slip_max"][1] == pytest.approx(0.6)
+
+
+def test_brake_after_settling_hand_made():
+    """Four wheels at 10 ms from 0 to 2 s, settled at 1.0 s: fl decays 200 e^(-(t-0.9)/0.1) from
+    0.9 s (so 200 e^-1 = 73.6 N m at 1.0 s, the peak after settling), fr 0, rl a step to 30 N m at
+    1.5 s, rr 10 N m throughout: at the end |(fl + rl) - (fr + rr)| = 200 e^-11 + 30 - 10."""
+    from tools.kpi import brake_after
+    t = np.round(np.arange(0.0, 2.001, 0.01), 6)
+    fl = np.where(t >= 0.9, 200.0 * np.exp(-(t - 0.9) / 0.1), 0.0)
+    tb = np.stack([fl, np.zeros(t.size), np.where(t >= 1.5, 30.0, 0.0), np.full(t.size, 10.0)], axis=1)
+    out = brake_after(t, tb, 1.0)
+    assert out["peak_nm"] == pytest.approx(200.0 * math.exp(-1.0))
+    assert out["peak_wheel"] == 0 and out["peak_after_s"] == pytest.approx(0.0, abs=1e-9)
+    assert out["end_nm"] == pytest.approx(30.0)
+    assert out["differential_end_nm"] == pytest.approx(200.0 * math.exp(-11.0) + 20.0)
+    assert out["differential_peak_nm"] == pytest.approx(200.0 * math.exp(-1.0) - 10.0)
+    assert out["samples"] == 101
+    # later on, only rl's step and rr remain
+    assert brake_after(t, tb, 1.6)["peak_nm"] == pytest.approx(30.0)
+    # never settled, or settled after the last sample: nothing to report
+    assert brake_after(t, tb, None)["peak_nm"] is None
+    assert brake_after(t, tb, 2.5)["peak_nm"] is None

@@ -10,11 +10,13 @@ import numpy as np
 from dbc import limits
 from dbc.reference import lane_change_reference
 from tools import kpi
+from tools.analysis.decoding import bus_to_sim
 from tools.analysis.reading import truth_wheels
 
 CONTROL_KEYS = ("dtc_m", "collision", "overshoot_pct", "settling_s", "rise_s", "y_rms_m", "y_nrmse_pct", "psi_rms_rad",
                 "psi_nrmse_pct", "r_rms_radps", "r_nrmse_pct", "d_off_m", "ay_max_mps2", "beta_max_deg",
-                "beta_rate_max_degps", "overshoot_vs_ref_pct")
+                "beta_rate_max_degps", "overshoot_vs_ref_pct", "brake_after_settling_nm", "brake_cmd_after_settling_nm",
+                "brake_differential_end_nm")
 
 
 def constraint_checks(st, decoded, beta, beta_rate) -> dict:
@@ -37,6 +39,20 @@ def constraint_checks(st, decoded, beta, beta_rate) -> dict:
         out[f"brake_cmd_{w}_nm"] = check(tb_cmd[:, i], limits.BRAKE_TORQUE_MAX_NM[i])
         out[f"brake_actual_{w}_nm"] = check(st["brake_torque_nm"][:, i], limits.BRAKE_TORQUE_MAX_NM[i])
     out["violations"] = int(sum(v["samples_over"] for v in out.values()))
+    return out
+
+
+def brake_after_settling(decoded, st, t_settled) -> dict:
+    """Brake torque, actual (VEH_* samples) and commanded (ECU_BRAKE_CMD, its bus time mapped to
+    simulation time), from the settling instant of the lane change on (docs/kpis.md §2.1)."""
+    cmds = decoded.commands
+    t_cmd = bus_to_sim(st, np.array([t for t, _ in cmds], dtype=float)) if cmds else np.zeros(0)
+    tb_cmd = np.array([c.brake_torque_cmd_nm for _, c in cmds], dtype=float).reshape(-1, 4)
+    out = {"t_settled_s": t_settled, "actual": kpi.brake_after(st["t"], st["brake_torque_nm"], t_settled),
+           "command": kpi.brake_after(t_cmd, tb_cmd, t_settled)}
+    for side in ("actual", "command"):
+        j = out[side]["peak_wheel"]
+        out[side]["peak_wheel"] = None if j is None else limits.WHEELS[j]
     return out
 
 
@@ -76,6 +92,11 @@ def control(decoded, info, truth, st) -> dict:
     beta = kpi.sideslip(vx, st["vy_mps"])
     beta_rate = kpi.rate(t, beta)
     deg = 180.0 / math.pi
+    # the settling instant: the trigger sample (where the step window and T_s start) + T_s
+    t_settled = float(tw[0]) + step["settling_s"] if step.get("settling_s") is not None else None
+    brakes = brake_after_settling(decoded, st, t_settled)
+    if t_settled is None:
+        notes.append("the lane change never settled within the trace (2 % band): no brake-after-settling KPI")
     out = {
         "t_trigger_s": t_trigger,
         "overshoot_pct": step.get("overshoot_pct"), "settling_s": step.get("settling_s"), "rise_s": step.get("rise_s"),
@@ -91,6 +112,8 @@ def control(decoded, info, truth, st) -> dict:
         "ay_max_mps2": float(np.max(np.abs(st["ay_mps2"]))),
         "beta_max_deg": float(np.max(np.abs(beta))) * deg,
         "beta_rate_max_degps": float(np.max(np.abs(beta_rate))) * deg,
+        "brake_after_settling_nm": brakes["actual"]["peak_nm"], "brake_cmd_after_settling_nm": brakes["command"]["peak_nm"],
+        "brake_differential_end_nm": brakes["actual"]["differential_end_nm"], "brake_after_settling": brakes,
         "constraints": constraint_checks(st, decoded, beta, beta_rate),
         "wheel_lock": kpi.wheel_lock(t, vx, st["wheel_speed_radps"]),
         "notes": notes,

@@ -14,6 +14,12 @@ DEFINITIONS = {
     "dtc_m": "lateral distance lead left-rear corner -> SV right-front corner when that corner reaches the lead's "
              "rear x; 0 on any footprint overlap (SV: width 1.8 m, CG-front 1.95 m, CG-rear 2.65 m, yaw-oriented)",
     "d_off_m": "y_ref - y at the last sample",
+    "brake_after_settling_nm": "peak |brake torque| of any wheel (VEH_BRAKE, actual) from the settling instant "
+                               "(trigger sample + settling_s) to the end of the trace; None if it never settles",
+    "brake_cmd_after_settling_nm": "the same for the commanded torque (ECU_BRAKE_CMD at its bus time mapped to "
+                                   "simulation time)",
+    "brake_differential_end_nm": "|(fl + rl) - (fr + rr)| actual brake torque at the last sample: differential "
+                                 "braking still held at the end of the run (a yaw trim)",
     "wheel_lock_events": "per wheel (fl, fr, rl, rr): runs of slip 1 - omega r / vx > 0.5 lasting >= 50 ms at vx > 2 m/s "
                          "(tools.kpi.wheel_lock; omega from VEH_WHEEL, r 0.31 m); control.wheel_lock has the times",
     "ay_max_mps2": "max |a_y| of VEH_STEER_ACC over the whole trace",

@@ -55,6 +55,9 @@ def format_summary(r: dict) -> str:
                   f"wheel locks {fmt(r.get('wheel_lock_events'))} {c.get('wheel_lock', {}).get('events', '')}",
                   f"  M_p {fmt(r['overshoot_pct'], '.2f')} %, T_s (2 %) {fmt(r['settling_s'], '.2f')} s, "
                   f"T_r (10-90 %) {fmt(r['rise_s'], '.2f')} s",
+                  f"  brakes after T_s: actual peak {fmt(r.get('brake_after_settling_nm'), '.0f')} N m, commanded peak "
+                  f"{fmt(r.get('brake_cmd_after_settling_nm'), '.0f')} N m, left-right difference at the end "
+                  f"{fmt(r.get('brake_differential_end_nm'), '.0f')} N m",
                   f"  RMS y {fmt(r['y_rms_m'], '.4f')} m ({fmt(r['y_nrmse_pct'], '.2f')} %), psi "
                   f"{fmt(r['psi_rms_rad'], '.4f')} rad ({fmt(r['psi_nrmse_pct'], '.2f')} %), r "
                   f"{fmt(r['r_rms_radps'], '.4f')} rad/s ({fmt(r['r_nrmse_pct'], '.2f')} %)  [% = RMS / max|ref| * 100]",
