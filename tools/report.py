@@ -297,10 +297,12 @@ def _section_runs(runs):
         rows.append([p["set"] or "?", scenario_name(r), controller_of(r), "ok" if is_ok(r) else "**failed**",
                      _cell(r, "collision"), _cell(r, "dtc_m"), _cell(r, "overshoot_pct"), _cell(r, "settling_s"),
                      _cell(r, "rise_s"), _cell(r, "y_nrmse_pct"), _cell(r, "d_off_m"), _cell(r, "ay_max_mps2"),
-                     _cell(r, "beta_max_deg"), _cell(r, "deadline_misses"), _cell(r, "solve_ms_p99"),
+                     _cell(r, "beta_max_deg"), _cell(r, "brake_after_settling_nm", 0), _cell(r, "brake_differential_end_nm", 0),
+                     _cell(r, "deadline_misses"), _cell(r, "solve_ms_p99"),
                      "" if is_ok(r) else str(r.get("error") or "failed").replace("|", "/").splitlines()[0][:120]])
     lines += _table(["set", "scenario", "controller", "status", "collision", "DTC [m]", "M_p [%]", "T_s [s]",
-                     "T_r [s]", "y NRMSE [%]", "D_off [m]", "a_y,max [m/s²]", "β max [deg]", "misses",
+                     "T_r [s]", "y NRMSE [%]", "D_off [m]", "a_y,max [m/s²]", "β max [deg]", "T_b after T_s [N m]",
+                     "ΔT_b end [N m]", "misses",
                      "solve p99 [ms]", "error"], rows)
     failed = [r for r in runs if not is_ok(r)]
     lines += ["", "### Failed runs", ""]
@@ -320,6 +322,8 @@ DEFINITIONS_MD = """## KPI definitions used here
   y_final the last value of y (MATLAB `stepinfo` default; docs/kpis.md §2 assumption).
 - **T_r** (rise time): 10 % → 90 % of the step y_trigger → y_final.
 - **T_s** (settling time): from the trigger until |y − y_final| stays within 2 % of the step.
+- **T_b after T_s**: the peak actual brake torque of any wheel from the settling instant (trigger + T_s) to the
+  end; **ΔT_b end**: |(T_fl + T_rl) − (T_fr + T_rr)| at the end of the run (docs/kpis.md §2.1).
 - **RMS** = sqrt(mean(e²)) of y − y_ref, ψ − ψ_ref and r − r_ref (paper Eq. 29), with the reference rebuilt from
   the announced scenario (dbc/reference.py: logistic in x, evaluated at the measured x and v_x). **NRMSE** =
   RMS / max|reference| × 100; the "y RMS [%]", "ψ RMS [%]", "ψ̇ RMS [%]" columns are NRMSE.
