@@ -218,6 +218,7 @@ def test_main_json_plots_and_truth(tmp_path, capsys, synth, clean):
         cols[f"fx_{w}_n"] = -200.0 * np.ones_like(t)
         cols[f"fy_{w}_n"] = 3000.0 * np.sin(t)
         cols[f"fz_{w}_n"] = 4000.0 * np.ones_like(t)
+        cols[f"brake_torque_{w}_nm"] = (500.0 if w == "rr" else 0.0) * np.exp(-t)   # only the truth has it
     with open(truth, "w") as f:
         f.write(",".join(cols) + ",comment\n")
         for k in range(t.size):
@@ -230,6 +231,12 @@ def test_main_json_plots_and_truth(tmp_path, capsys, synth, clean):
     expected_kamm = math.hypot(200.0, 3000.0 * max(np.abs(np.sin(t)))) / (0.9 * 4000.0)
     assert r["kamm_max"]["fl"] == pytest.approx(expected_kamm, rel=1e-6)
     assert r["friction"]["gg_source"] == "truth"
+    b = r["control"]["brake_after_settling"]
+    first = t[t >= b["t_settled_s"]][0]
+    assert b["actual_source"] == "truth" and b["actual"]["peak_wheel"] == "rr"
+    assert r["brake_after_settling_nm"] == pytest.approx(500.0 * math.exp(-first), rel=1e-5)
+    assert r["brake_differential_end_nm"] == pytest.approx(500.0 * math.exp(-t[-1]), rel=1e-4)
+    assert b["bus"]["peak_wheel"] == "fl"                 # the bus samples' own figure stays beside it
     for png in ("tracking.png", "path.png", "actuators.png", "gg.png", "kamm.png", "solve_time.png",
                 "command_period.png"):
         assert (plots / png).is_file(), png

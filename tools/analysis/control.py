@@ -42,15 +42,23 @@ def constraint_checks(st, decoded, beta, beta_rate) -> dict:
     return out
 
 
-def brake_after_settling(decoded, st, t_settled) -> dict:
-    """Brake torque, actual (VEH_* samples) and commanded (ECU_BRAKE_CMD, its bus time mapped to
-    simulation time), from the settling instant of the lane change on (docs/kpis.md §2.1)."""
+def brake_after_settling(decoded, st, t_settled, truth=None) -> dict:
+    """Brake torque, actual and commanded (ECU_BRAKE_CMD, its bus time mapped to simulation time),
+    from the settling instant of the lane change on (docs/kpis.md §2.1). The actual torque comes
+    from the truth CSV when it has the wheels' torques (every plant step: a decaying torque's peak
+    falls between the bus samples, 35 ms apart in lockstep), else from the VEH_* samples."""
     cmds = decoded.commands
     t_cmd = bus_to_sim(st, np.array([t for t, _ in cmds], dtype=float)) if cmds else np.zeros(0)
     tb_cmd = np.array([c.brake_torque_cmd_nm for _, c in cmds], dtype=float).reshape(-1, 4)
-    out = {"t_settled_s": t_settled, "actual": kpi.brake_after(st["t"], st["brake_torque_nm"], t_settled),
+    cols = [truth.get(f"brake_torque_{w}_nm") for w in limits.WHEELS] if truth else [None]
+    if truth and truth.get("time_s") is not None and all(c is not None for c in cols):
+        source, t_act, tb_act = "truth", truth["time_s"], np.stack(cols, axis=1)   # plant.vehicle.TRUTH_COLUMNS
+    else:
+        source, t_act, tb_act = "bus", st["t"], st["brake_torque_nm"]
+    out = {"t_settled_s": t_settled, "actual_source": source, "actual": kpi.brake_after(t_act, tb_act, t_settled),
+           "bus": kpi.brake_after(st["t"], st["brake_torque_nm"], t_settled),
            "command": kpi.brake_after(t_cmd, tb_cmd, t_settled)}
-    for side in ("actual", "command"):
+    for side in ("actual", "bus", "command"):
         j = out[side]["peak_wheel"]
         out[side]["peak_wheel"] = None if j is None else limits.WHEELS[j]
     return out
@@ -94,7 +102,7 @@ def control(decoded, info, truth, st) -> dict:
     deg = 180.0 / math.pi
     # the settling instant: the trigger sample (where the step window and T_s start) + T_s
     t_settled = float(tw[0]) + step["settling_s"] if step.get("settling_s") is not None else None
-    brakes = brake_after_settling(decoded, st, t_settled)
+    brakes = brake_after_settling(decoded, st, t_settled, truth)
     if t_settled is None:
         notes.append("the lane change never settled within the trace (2 % band): no brake-after-settling KPI")
     out = {

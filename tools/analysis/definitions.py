@@ -14,8 +14,9 @@ DEFINITIONS = {
     "dtc_m": "lateral distance lead left-rear corner -> SV right-front corner when that corner reaches the lead's "
              "rear x; 0 on any footprint overlap (SV: width 1.8 m, CG-front 1.95 m, CG-rear 2.65 m, yaw-oriented)",
     "d_off_m": "y_ref - y at the last sample",
-    "brake_after_settling_nm": "peak |brake torque| of any wheel (VEH_BRAKE, actual) from the settling instant "
-                               "(trigger sample + settling_s) to the end of the trace; None if it never settles",
+    "brake_after_settling_nm": "peak |brake torque| of any wheel, actual, from the settling instant (trigger sample "
+                               "+ settling_s) to the end of the trace; from the truth CSV (every plant step) when "
+                               "given, else VEH_BRAKE (control.brake_after_settling.actual_source); None if it never settles",
     "brake_cmd_after_settling_nm": "the same for the commanded torque (ECU_BRAKE_CMD at its bus time mapped to "
                                    "simulation time)",
     "brake_differential_end_nm": "|(fl + rl) - (fr + rr)| actual brake torque at the last sample: differential "
