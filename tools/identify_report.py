@@ -51,8 +51,10 @@ def calibration_text(res: dict) -> str:
                 f"identified: front tyre F_x / kappa at kappa {s['kappa_mean']:.3f}, +- {s['c_kappa_sigma']:.0f} N")
     for axle in ("front", "rear"):
         f = r[f"brake_{axle}"]
-        body = _sub(body, f"lag_{axle}_s", round(f["lag_s"], 4),
-                    f"identified: lag {f['lag_s']:.3f} s (+ dead time {f['dead_time_s']:.3f} s the model omits)")
+        # the model's first-order lag carries the dead time too: e^(-T_d s)/(1 + T_l s) ~ 1/(1 + (T_d + T_l) s),
+        # the same mean delay; with T_l alone the ECU expects its brakes to release 60 ms sooner than they do
+        body = _sub(body, f"lag_{axle}_s", round(f["lag_s"] + f["dead_time_s"], 4),
+                    f"identified: lag {f['lag_s']:.3f} s + dead time {f['dead_time_s']:.3f} s (the model has one lag)")
     fr = r["friction"]
     lat = ", ".join(f"mu {k}: {v:.3f}" for k, v in sorted(fr["lateral"].items()))
     lon = ", ".join(f"mu {k}: {v:.3f}" for k, v in sorted(fr["longitudinal"].items()))
@@ -125,7 +127,8 @@ def write_report(res: dict, out: Path) -> Path:
              f"| C_r axle [kN/rad] | {b['cr_axle_npr'] / 1e3:.1f} | {b['cr_sigma'] / 1e3:.2f} | 140.0 |",
              f"| C_kappa [kN] | {r['slip_stiffness']['c_kappa_n'] / 1e3:.1f} | {r['slip_stiffness']['c_kappa_sigma'] / 1e3:.3f} | 100.0 |",
              f"| brake lag front / rear [s] | {r['brake_front']['lag_s']:.3f} / {r['brake_rear']['lag_s']:.3f} | "
-             f"dead time {r['brake_front']['dead_time_s']:.3f} / {r['brake_rear']['dead_time_s']:.3f} s (not in the model) | 0.120 / 0.050 |",
+             f"dead time {r['brake_front']['dead_time_s']:.3f} / {r['brake_rear']['dead_time_s']:.3f} s (the calibration's "
+             "one lag is their sum) | 0.120 / 0.050 |",
              f"| usable lateral friction [mu g] | {r['friction_usable_lateral']:.3f} | per mu: "
              + ", ".join(f"{k}: {v:.3f}" for k, v in sorted(r["friction"]["lateral"].items())) + " | 1.0 |",
              f"| usable longitudinal friction [mu g] | {r['friction_usable_longitudinal']:.3f} | per mu: "
