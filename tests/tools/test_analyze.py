@@ -87,6 +87,17 @@ def test_required_keys_and_known_control_kpis(clean, synth):
     assert r["scenario"]["set_id"] == 1 and r["scenario"]["speed_set_mps"] == pytest.approx(25.0)
     assert r["control"]["constraints"]["violations"] == 0
     assert r["control"]["ecu_ref_y_dev_max_m"] < 0.2       # ECU_REF follows the rebuilt reference
+    # brakes from the settling instant (trigger sample + T_s) on, to the DBC resolution (1.2 N m front): the synthetic
+    # plant applies (300 max(0, sin t),
+    # 0, 100, 50) N m, the ECU commands (400, 0, 120, 0) N m throughout
+    t_settled = synth.t_state[k0] + settle
+    tail = synth.t_state[synth.t_state >= r["control"]["brake_after_settling"]["t_settled_s"]]
+    assert r["control"]["brake_after_settling"]["t_settled_s"] == pytest.approx(t_settled, abs=2e-3)
+    assert r["brake_after_settling_nm"] == pytest.approx(max(100.0, 300.0 * max(0.0, float(np.max(np.sin(tail))))), abs=1.2)
+    assert r["brake_cmd_after_settling_nm"] == pytest.approx(400.0, abs=1.2)
+    t_end = synth.t_state[-1]
+    assert r["brake_differential_end_nm"] == pytest.approx(300.0 * max(0.0, math.sin(t_end)) + 50.0, abs=1.2)
+    assert r["control"]["brake_after_settling"]["command"]["differential_end_nm"] == pytest.approx(520.0, abs=1.2)
 
 
 def test_known_timing_kpis(clean, synth):
@@ -207,6 +218,7 @@ def test_main_json_plots_and_truth(tmp_path, capsys, synth, clean):
         cols[f"fx_{w}_n"] = -200.0 * np.ones_like(t)
         cols[f"fy_{w}_n"] = 3000.0 * np.sin(t)
         cols[f"fz_{w}_n"] = 4000.0 * np.ones_like(t)
+        cols[f"brake_torque_{w}_nm"] = (500.0 if w == "rr" else 0.0) * np.exp(-t)   # only the truth has it
     with open(truth, "w") as f:
         f.write(",".join(cols) + ",comment\n")
         for k in range(t.size):
@@ -219,6 +231,12 @@ def test_main_json_plots_and_truth(tmp_path, capsys, synth, clean):
     expected_kamm = math.hypot(200.0, 3000.0 * max(np.abs(np.sin(t)))) / (0.9 * 4000.0)
     assert r["kamm_max"]["fl"] == pytest.approx(expected_kamm, rel=1e-6)
     assert r["friction"]["gg_source"] == "truth"
+    b = r["control"]["brake_after_settling"]
+    first = t[t >= b["t_settled_s"]][0]
+    assert b["actual_source"] == "truth" and b["actual"]["peak_wheel"] == "rr"
+    assert r["brake_after_settling_nm"] == pytest.approx(500.0 * math.exp(-first), rel=1e-5)
+    assert r["brake_differential_end_nm"] == pytest.approx(500.0 * math.exp(-t[-1]), rel=1e-4)
+    assert b["bus"]["peak_wheel"] == "fl"                 # the bus samples' own figure stays beside it
     for png in ("tracking.png", "path.png", "actuators.png", "gg.png", "kamm.png", "solve_time.png",
                 "command_period.png"):
         assert (plots / png).is_file(), png
