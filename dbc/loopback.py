@@ -1,8 +1,8 @@
-"""The 'loopback' bus: a python-can `virtual` bus served to other processes on 127.0.0.1.
+"""The 'loopback' bus: one CAN bus shared by processes on 127.0.0.1 over WebSockets.
 
-The server is python-can-remote's RemoteServer (each websocket client gets its own
-virtual-bus instance on one shared channel, so a frame one client sends reaches all
-the others). We add what it lacks: listening on 127.0.0.1 only, a ready line, an idle
+The server is python-can-remote's RemoteServer (HTTP upgrade, wire format; its RemoteBus is
+the client), with a relay of our own on the hot path (dbc.relay): a frame one client sends
+reaches all the others as it came, stamped with the bus time. We add what it lacks: listening on 127.0.0.1 only, a ready line, an idle
 shutdown so an auto-started server stops by itself once the last client has gone
 (nothing is left running after a demo or a test), and that the bus is ours alone
 (GuardedServer): no web UI (python-can-remote serves one at GET /), no WebSocket upgrade
@@ -98,6 +98,10 @@ def _server_class():
                 return server.refuse(self, 403, "wrong token" if given else "missing token")
             self.start_websocket()
 
+        def start_websocket(self):
+            from dbc.relay import serve_client
+            serve_client(self, self.server.relay)     # frames relayed as they are (dbc.relay), not via a virtual bus each
+
         def do_POST(self):
             self.server.refuse(self, 405, "POST is not a bus connection")
 
@@ -105,9 +109,11 @@ def _server_class():
         """python-can-remote's server behind the checks above (its handler class is fixed in its
         constructor, so the guarded one is put in after)."""
 
-        def __init__(self, host, port, token: str, log=None, **config):
-            super().__init__(host, port, **config)
+        def __init__(self, host, port, token: str, log=None, channel: str = "hil", **config):
+            from dbc.relay import RelayBus
+            super().__init__(host, port, channel=channel, **config)
             self.RequestHandlerClass = GuardedHandler
+            self.relay = RelayBus(channel)
             self.token = token
             self.log = log or sys.stderr
             self.refused = 0
@@ -162,7 +168,7 @@ def serve(port: int = DEFAULT_PORT, idle_exit_s: float | None = 5.0, channel: st
     try:
         while True:
             time.sleep(0.2)
-            if server.clients:
+            if server.relay.clients:
                 seen_client = True
                 idle_since = time.monotonic()
             elif idle_exit_s is not None and time.monotonic() - idle_since > (idle_exit_s if seen_client else max(idle_exit_s, 30.0)):
