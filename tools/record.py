@@ -5,6 +5,9 @@ about 3 million frames or 140 MB of candump text, costs the recorder no memory.
 python-can's Logger picks the writer by extension (.log = candump -L via its canutils
 writer, .asc, .blf, .csv...), so `hil analyze` reads our traces and `candump -L vcan0`
 traces alike.
+
+A campaign run starts it as `python -m tools.record --bus SPEC -o FILE` (tools.session): the same
+recorder without the `hil` CLI's imports of every command, a third of its CPU in a short run.
 """
 
 import signal
@@ -58,10 +61,22 @@ def record(bus_spec: str, path: str, duration_s: float | None = None, ready=None
     return count
 
 
-def main(args) -> int:
+def main(args=None) -> int:
+    """`hil record` (args parsed by the CLI) or `python -m tools.record` (parses argv itself)."""
+    if args is None or isinstance(args, list):
+        import argparse
+        parser = argparse.ArgumentParser(prog="python -m tools.record", description=__doc__.splitlines()[0])
+        parser.add_argument("--bus", default="auto")
+        parser.add_argument("-o", "--output", required=True)
+        parser.add_argument("--duration", type=float, default=None)
+        args = parser.parse_args(args)
     try:
         record(args.bus, args.output, args.duration)
     except BusSpecError as exc:
         print(f"hil record: {exc}", file=sys.stderr)
         return 2
     return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -135,7 +135,7 @@ def run_session(bus_spec: str, scenario: str, controller: str, out_dir, lockstep
                 procs.append((gw, log))
                 _wait_for_line(out / "gateway.txt", "forwarding", gw, 30)
             if record:
-                rec, log = _start([PY, "-m", "tools.cli", "record", "--bus", spec, "-o", str(paths["trace"])],
+                rec, log = _start([PY, "-m", "tools.record", "--bus", spec, "-o", str(paths["trace"])],
                                   out / "recorder.txt", env=env)
                 procs.append((rec, log))
                 _wait_for_line(out / "recorder.txt", "recording", rec, 30)
