@@ -6,6 +6,7 @@ import gzip
 import io
 import math
 import re
+import warnings
 from collections import Counter
 from pathlib import Path
 
@@ -110,6 +111,24 @@ def _safe_iter(reader, bad: Counter):
         yield msg
 
 
+def _load_numeric_csv(path: Path) -> dict | None:
+    """The common case, a clean all-numeric CSV (the plant's), parsed by numpy's C reader: a campaign
+    analyses every run and the cell-by-cell parse below was most of that. None when the file is not
+    that (a bad cell, a ragged row): then the tolerant parse decides."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            header = next(line for line in f if not line.lstrip().startswith("#"))
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")          # a header-only file: "input contained no data"
+                table = np.loadtxt(f, delimiter=",", comments="#", ndmin=2, dtype=float)
+    except (StopIteration, ValueError, UnicodeDecodeError, OSError):
+        return None
+    names = [h.strip().lower() for h in header.rstrip("\r\n").split(",")]
+    if table.size and table.shape[1] != len(names):
+        return None
+    return {name: (table[:, j].copy() if table.size else np.asarray([], dtype=float)) for j, name in enumerate(names)}
+
+
 def load_truth(path) -> dict:
     """Plant ground-truth CSV -> {lower-case column name: float array}.
 
@@ -120,6 +139,9 @@ def load_truth(path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise AnalyzeError(f"truth CSV not found: {path}")
+    fast = _load_numeric_csv(path)
+    if fast is not None:
+        return fast
     try:
         with open(path, newline="", encoding="utf-8", errors="replace") as f:
             rows = list(csv.reader(row for row in f if not row.lstrip().startswith("#")))
