@@ -44,7 +44,9 @@ class CpuSampler(threading.Thread):
                 try:
                     with child.oneshot():
                         times = child.cpu_times()
-                        entry = self.seen.setdefault(child.pid, [_role(child.cmdline()), 0.0])
+                        entry = self.seen.setdefault(child.pid, ["other", 0.0])
+                        if entry[0] == "other":        # seen between fork and exec: name it once it has its command line
+                            entry[0] = _role(child.cmdline())
                         entry[1] = max(entry[1], times.user + times.system)
                 except psutil.Error:
                     pass
