@@ -19,7 +19,7 @@ import tomllib
 import traceback
 from pathlib import Path
 
-SPEC_VERSION = 1           # bump when the meaning of a spec field changes
+SPEC_VERSION = 2           # bump when the meaning of a spec field changes (2: the solver's identity)
 DEFAULT_CALIBRATION = "default"
 
 
@@ -78,7 +78,17 @@ def make_spec(scenario, controller: str, scenario_overrides: dict | None = None,
         params.update(params_overrides)
     return {"v": SPEC_VERSION, "scenario": keys, "params": params,
             "params_overrides": dict(params_overrides or {}), "controller": controller,
-            "calibration": calibration, "seed": seed, "faults": faults, "lockstep": bool(lockstep)}
+            "calibration": calibration, "solver": solver_identity(controller, calibration),
+            "seed": seed, "faults": faults, "lockstep": bool(lockstep)}
+
+
+def solver_identity(controller: str, calibration: str) -> str:
+    """The build-cache key of the controller's solver under the run's calibration (ecu.codegen.cache_key:
+    the OCP sources, the calibration, weights and build settings). In the spec, so that a campaign
+    resumed after a change of weights or of the OCP runs again rather than reusing its old rows."""
+    from ecu.codegen import cache_key
+    with _calibration_env(calibration):
+        return cache_key(controller)
 
 
 @contextlib.contextmanager

@@ -23,6 +23,16 @@ def test_spec_hash_is_stable_and_changes_with_anything_that_shapes_the_run():
     assert len({spec_hash(s) for s in [a, *others]}) == 6
 
 
+def test_a_change_of_the_controllers_weights_changes_the_hash_so_a_resume_runs_again(monkeypatch):
+    """The resume key covers the solver's identity (its build-cache key: OCP sources, calibration,
+    weights): a campaign resumed after a retune does not reuse the old rows."""
+    import ecu.codegen
+    a = make_spec("set1_v100", "planar")
+    monkeypatch.setattr(ecu.codegen, "cache_key", lambda controller: "retuned")
+    b = make_spec("set1_v100", "planar")
+    assert b["solver"] == "retuned" != a["solver"] and spec_hash(a) != spec_hash(b)
+
+
 def test_materialised_files_load_with_the_plants_own_loaders(tmp_path):
     spec = make_spec("set2_mu05", "planar", {"wind_kph": 20.0}, {"mass_kg": 1550.0, "lf_m": 1.10})
     scenario_path, params_path = materialise(spec, tmp_path)
