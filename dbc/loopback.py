@@ -141,8 +141,8 @@ def _terminate(signum, frame):
 
 def serve(port: int = DEFAULT_PORT, idle_exit_s: float | None = 5.0, channel: str = "hil", token: str | None = None,
           log_path: str | None = None) -> int:
-    from dbc.realtime import RT_PRIORITY_BUS, set_fifo
-    sched = set_fifo(RT_PRIORITY_BUS)
+    from dbc.realtime import RT_PRIORITY_BUS, lock_memory, set_fifo
+    sched = f"{set_fifo(RT_PRIORITY_BUS)}, {lock_memory()}"
     logging.getLogger("can_remote").setLevel(logging.WARNING)
     logging.getLogger("can").setLevel(logging.WARNING)
     own_token = token is None

@@ -73,6 +73,7 @@ def apply_ecu(priority: int | None = RT_PRIORITY_ECU, cpus: list[int] | None = N
     if priority:
         notes["sched"] = set_fifo(priority, {"ecu-solver": max(priority - SOLVER_PRIORITY_BELOW, 1),
                                              "ecu-rx": max(priority - RX_PRIORITY_BELOW, 1)})
+        notes["memory"] = lock_memory()
     else:
         notes["sched"] = "SCHED_OTHER (real-time priority not requested)"
     if cpus:
@@ -134,3 +135,23 @@ def host_steal_s(path: str = "/proc/stat") -> float | None:
         return int(fields[8]) / os.sysconf("SC_CLK_TCK") if fields[0] == "cpu" else None
     except (OSError, IndexError, ValueError):
         return None
+
+
+MCL_CURRENT, MCL_FUTURE = 1, 2     # <sys/mman.h>
+
+
+def lock_memory() -> str:
+    """mlockall(MCL_CURRENT | MCL_FUTURE) where permitted: every page of the process made resident now
+    and never reclaimed, so that no cycle waits for a page fault (the usual practice of real-time
+    Linux processes, as cyclictest -m). Without it the kernel may drop a cold page, a code path
+    run once a minute or the solver's library, and the next touch reads it back from disk: some
+    VMs reclaim cold memory on their own (DAMON's pageout scheme). Needs CAP_IPC_LOCK or a large
+    enough RLIMIT_MEMLOCK; otherwise the process runs unlocked and says so (docs/timing.md)."""
+    import ctypes
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
+            return f"memory not locked (mlockall: {os.strerror(ctypes.get_errno())})"
+    except (OSError, AttributeError) as exc:
+        return f"memory not locked ({exc})"
+    return "memory locked (mlockall)"

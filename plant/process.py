@@ -22,7 +22,7 @@ from dbc import messages, secoc
 from dbc.codec import Packer, Receiver
 from dbc.limits import ECU_CYCLE_S
 from dbc.process import FixedLog, emit_summary, stop_on_signals
-from dbc.realtime import RT_PRIORITY_PLANT, drop_realtime, rss_bytes, set_fifo
+from dbc.realtime import RT_PRIORITY_PLANT, drop_realtime, lock_memory, rss_bytes, set_fifo
 from plant.gate import SafetyGate
 
 TICK_S = 0.002                       # real-time loop period: two 1 kHz steps per wake-up
@@ -207,7 +207,7 @@ class PlantProcess:
         self.publish_scenario()
 
     def run_realtime(self):
-        self.sched = set_fifo(RT_PRIORITY_PLANT)
+        self.sched = f"{set_fifo(RT_PRIORITY_PLANT)}, {lock_memory()}"
         # hold the car at its initial state (published, not integrated) until the ECU is up
         deadline = time.monotonic() + self.wait_for_ecu_s
         waited = 0
