@@ -42,13 +42,19 @@ def test_prepare_plus_feedback_is_one_sqpmethod_step_over_a_closed_loop(controll
         ref = solver(x0=c.w0, p=c.p, lbx=c.lbx, ubx=c.ubx, lbg=c.lbg, ubg=c.ubg)
         assert solver.stats()["success"] or solver.stats()["return_status"] == "Maximum_Iterations_Exceeded"
         x, x_ref = c.w0 + c.dw, np.array(ref["x"]).ravel()
-        # the road-wheel angle plan (the command) to 1e-6 rad; all of w (rad, m, kN m, kN m/s) to 2e-4:
-        # the rates are the QP's flattest directions (measured at 1e-8: steering rates up to 2.5e-6 rad/s,
-        # brake rates 9.3e-5 kN m/s apart, both QPs 1.6e-3 from qpOASES's active-set answer); a wrong box
-        # or bound moves them far more
+        # the road-wheel angle plan (the command) to 1e-6 rad; the brake-torque rates (kN m/s) to 5e-3,
+        # 0.07 % of their 7 kN m/s limit; the rest of w (rad, m, kN m) to 2e-4. The brake rates are the
+        # QP's flattest directions: priced by an L1 term and a quadratic one at Bryson's 3000 N m (retune 3),
+        # two IPMs at 1e-8 stop up to 1.9e-3 kN m/s apart there (measured over this loop), both 1.6e-3 from
+        # qpOASES's active-set answer with the earlier weights; everything else agreed to 6.8e-5 (tb_cal).
+        # A wrong box or bound moves the plan far more (a copy without the Tb_cal bounds: 7.3e-4 rad)
         steer = [lay.x_index(j) + 6 for j in range(lay.N + 1)]
+        rates = np.zeros(x.size, bool)
+        for j in range(lay.N):
+            rates[lay.u_index(j) + 1:lay.u_index(j) + len(lay.controls)] = True   # d_tb_* (none for a bicycle)
         np.testing.assert_allclose(x[steer], x_ref[steer], rtol=0, atol=1e-6)
-        np.testing.assert_allclose(x, x_ref, rtol=0, atol=2e-4)
+        np.testing.assert_allclose(x[rates], x_ref[rates], rtol=0, atol=5e-3)
+        np.testing.assert_allclose(x[~rates], x_ref[~rates], rtol=0, atol=2e-4)
         angle, tb = ctrl.command(1)
         sim.set_command(angle, tb)
         for _ in range(35):

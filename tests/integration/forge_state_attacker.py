@@ -1,10 +1,14 @@
 """A state forger for the real-process test: its own OS process on the live loopback bus. From
 --start-s after it first sees the plant's state for --for-s, it answers every genuine VEH_* frame
 with a forged one --lag-s after it (0: at once): the same message with the counter one ahead
-(pre-empting the genuine next frame) and the pose --dx-m along x (30 m back). Prints one JSON line (what it sent)."""
+(pre-empting the genuine next frame) and the pose --dx-m along x (30 m back). With --predict the
+forged frames are the next sample as the genuine one predicts it (plant_step + 1, the pose moved on
+by the last genuine speeds over plant_dt), so a sample that mixes both senders' frames is as
+plausible as an all-forged one. Prints one JSON line (what it sent)."""
 
 import argparse
 import json
+import math
 import sys
 import time
 
@@ -22,6 +26,7 @@ def main() -> int:
     ap.add_argument("--timeout-s", type=float, default=90.0)
     ap.add_argument("--lag-s", type=float, default=0.0, help="send each forged frame this long after the genuine one")
     ap.add_argument("--dx-m", type=float, default=-30.0, help="the forged pose this far along x from the genuine one")
+    ap.add_argument("--predict", action="store_true", help="forge the next sample as the genuine one predicts it")
     args = ap.parse_args()
     port = parse_spec(args.bus).port
     deadline = time.monotonic() + args.timeout_s
@@ -31,6 +36,7 @@ def main() -> int:
     veh = {contract.spec(n).frame_id: n for n in contract.specs if n.startswith("VEH_")}
     bus = open_bus(args.bus)
     first, sent = None, 0
+    last = {"vx": 0.0, "vy": 0.0, "yaw_rate": 0.0, "plant_dt": 0.01}     # the genuine speeds and step seen last
     try:
         while time.monotonic() < deadline:
             try:
@@ -47,8 +53,16 @@ def main() -> int:
             if now - first > args.start_s + args.for_s:
                 break
             values = contract.decode_raw(msg.arbitration_id, bytes(msg.data))
+            last.update({k: v for k, v in values.items() if k in last})
             counter = (int(values.pop("alive_counter")) + 1) % 16
             values.pop("crc8")
+            if args.predict and "plant_step" in values:
+                values["plant_step"] += 1
+            if args.predict and "x" in values:
+                dt, yaw = last["plant_dt"], values["yaw"]
+                values["x"] += (last["vx"] * math.cos(yaw) - last["vy"] * math.sin(yaw)) * dt
+                values["y"] += (last["vx"] * math.sin(yaw) + last["vy"] * math.cos(yaw)) * dt
+                values["yaw"] += last["yaw_rate"] * dt
             if "x" in values:
                 values["x"] = max(values["x"] + args.dx_m, 0.0)
             if args.lag_s > 0:

@@ -66,14 +66,14 @@ def test_a_replay_of_154_command_frames_20_cycles_ahead_does_not_freeze_steering
     assert steer["period_ms_mean"] == pytest.approx(35.0, abs=0.5)                    # replayed frames not in the timing
 
 
-def _forge_state(tmp_path, lag_s, dx_m=-30.0):
+def _forge_state(tmp_path, lag_s, dx_m=-30.0, predict=False):
     port = free_port()
     result = {}
     session = threading.Thread(target=lambda: result.update(
         run_session(f"loopback:{port}", _short(tmp_path, 4.0), "planar", tmp_path / "run")))
     session.start()
     forger = subprocess.run([sys.executable, "-m", "tests.integration.forge_state_attacker", "--bus", f"loopback:{port}",
-                             "--start-s", "1.5", "--for-s", "0.6", "--lag-s", str(lag_s), "--dx-m", str(dx_m)],
+                             "--start-s", "1.5", "--for-s", "0.6", "--lag-s", str(lag_s), "--dx-m", str(dx_m)] + (["--predict"] if predict else []),
                             capture_output=True, text=True, timeout=180, cwd=Path(__file__).parent.parent.parent)
     session.join(180)
     assert forger.returncode == 0, (forger.stdout, forger.stderr[-2000:])
@@ -96,14 +96,15 @@ def test_forged_state_pre_empting_the_counters_at_once_is_refused_as_early_and_t
 
 def test_a_plausible_forged_state_just_before_the_genuine_slot_holds_the_ecu_then_faults_it_with_the_cause(tmp_path):
     """A forger 8 ms after each genuine frame (2 ms before the next one's slot, within the rhythm's
-    tolerance) with a pose only 5 cm off, within the plausibility tolerances: the receivers cannot tell
+    tolerance), each the next sample as the genuine one predicts it with a pose only 5 cm off, within the
+    plausibility tolerances even where a sample mixes both senders' frames: the receivers cannot tell
     the two senders apart. The ECU's receiver flags the conflict and no sample is refused as
     implausible, so it is not told apart: the ECU holds on its plan, goes to FAULT after
     CONFLICT_FAULT_S with the cause, and is ACTIVE again after the attack. `hil analyze` marks the run
     failed (not told apart for longer than 0.35 s). (A forger 30 m back is told apart by plausibility:
     the ECU keeps solving on the genuine samples, ecu.inputs / ConflictJudge.)"""
     from dbc.integrity import CONFLICT_CLEAR_S, CONFLICT_FAULT_S
-    result, sent = _forge_state(tmp_path, 0.008, -0.05)
+    result, sent = _forge_state(tmp_path, 0.008, -0.05, predict=True)
     ecu = result["ecu"]
     assert ecu["rx"]["rejected"]["conflict"] > 0.05 * sent["sent_frames"], (ecu["rx"], sent)
     # held on the plan, then FAULT with the cause; each stretch not told apart holds at most CONFLICT_FAULT_S, but a
