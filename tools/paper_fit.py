@@ -155,9 +155,9 @@ def rms_normalisations(trace_path) -> dict:
     (if any) behind the paper's 5.7-7.4 / 55-71 / 388-501 %. Window: trigger to the end of the run."""
     from dbc.reference import lane_change_reference
     from tools.analyze import decode, load_contract, read_trace, state_arrays
-    st = state_arrays(decode(read_trace(trace_path)[0], load_contract(None)))
     dec = decode(read_trace(trace_path)[0], load_contract(None))
-    info = dec["scenarios"][0][1]
+    st = state_arrays(dec)
+    info = dec.scenarios[0][1]
     y_ref, psi_ref, r_ref = lane_change_reference(st["x_m"], st["vx_mps"], info.ref_amplitude_m, info.ref_slope_per_m,
                                                   info.ref_inflection_x_m)
     w = st["x_m"] >= info.trigger_x_m
