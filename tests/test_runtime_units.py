@@ -343,12 +343,10 @@ def test_the_ecu_holds_on_its_plan_under_a_conflict_or_a_few_lost_samples_then_f
 
 
 def test_the_input_monitor_refuses_an_implausible_sample_and_reports_a_conflict():
-    import time as _time
 
     from dbc import messages
     from dbc.codec import Packer
     from dbc.contract import VehicleState
-    from ecu.inputs import InputMonitor
 
     def state(k, x):
         return VehicleState(plant_step=10 * k, sim_time_s=0.01 * k, vx_mps=25.0, vy_mps=0.0, yaw_rate_radps=0.0, yaw_rad=0.0,
@@ -362,21 +360,7 @@ def test_the_input_monitor_refuses_an_implausible_sample_and_reports_a_conflict(
     frames += [(0.06, f) for f in messages.state_frames(packer, state(6, 0.25 * 6 - 30.0), 1e-3, 6)]
     frames += [(0.061, f) for f in messages.state_frames(packer, state(6, 0.25 * 6), 1e-3, 6)]   # same counter, other bytes
 
-    class Bus:
-        def recv(self, timeout):
-            if not frames:
-                _time.sleep(0.01)
-                return None
-            now[0], f = frames.pop(0)
-            return f
-
-    monitor = InputMonitor(Bus(), clock=lambda: now[0])
-    monitor.start()
-    deadline = _time.monotonic() + 2
-    while frames and _time.monotonic() < deadline:
-        _time.sleep(0.01)
-    _time.sleep(0.05)
-    monitor.stop()
+    monitor = _monitor_fed(frames, now)
     stats = monitor.assembly_stats()
     assert monitor.snapshots == 6 and monitor.state.x_m == pytest.approx(1.25, abs=0.01)     # the jump not used
     assert stats["implausible"] == 1 and stats["by_reason"] == {"position": 1}
@@ -389,12 +373,10 @@ def test_the_input_monitor_keeps_the_genuine_samples_under_a_conflict_it_tells_a
     in first (the genuine frame then conflicts). Its samples are refused as implausible while the
     conflict is active, so the conflict is told apart (dbc.integrity.ConflictJudge): conflict() reports
     none, and the genuine samples that follow the chain are the snapshot."""
-    import time as _time
 
     from dbc import messages
     from dbc.codec import Packer
     from dbc.contract import VehicleState
-    from ecu.inputs import InputMonitor
 
     def state(k, x):
         return VehicleState(plant_step=10 * k, sim_time_s=0.01 * k, vx_mps=25.0, vy_mps=0.0, yaw_rate_radps=0.0, yaw_rad=0.0,
@@ -411,6 +393,22 @@ def test_the_input_monitor_keeps_the_genuine_samples_under_a_conflict_it_tells_a
         if k >= 6:                                                    # ... else right after the genuine frame: early
             frames += [(t + 0.001, f) for f in messages.state_frames(packer, state(k + 1, 0.25 * k - 30.0), 1e-3, k + 1)]
 
+    monitor = _monitor_fed(frames, now)
+    rx = monitor.receiver
+    assert rx.rejected["conflict"] >= 2 and rx.rejected["early"] >= 6 * 4      # both kinds of the forger's frames
+    assert monitor.assembly_stats()["implausible"] == 2                       # the two slipped samples, not used
+    assert monitor.state.x_m == pytest.approx(0.25 * 11, abs=0.01) and monitor.snapshots == 10
+    assert rx.conflict(0.115, messages.STATE_MESSAGES) is not None             # a conflict, and yet ...
+    assert monitor.conflict(0.115) is None                                     # ... told apart: the ECU solves on
+
+
+def _monitor_fed(frames, now):
+    """An InputMonitor fed `frames` [(time, frame)] by a stand-in bus (a unit test), its clock the
+    time of the frame last handed over (`now[0]`); stopped once every frame is read."""
+    import time as _time
+
+    from ecu.inputs import InputMonitor
+
     class Bus:
         def recv(self, timeout):
             if not frames:
@@ -426,9 +424,4 @@ def test_the_input_monitor_keeps_the_genuine_samples_under_a_conflict_it_tells_a
         _time.sleep(0.01)
     _time.sleep(0.05)
     monitor.stop()
-    rx = monitor.receiver
-    assert rx.rejected["conflict"] >= 2 and rx.rejected["early"] >= 6 * 4      # both kinds of the forger's frames
-    assert monitor.assembly_stats()["implausible"] == 2                       # the two slipped samples, not used
-    assert monitor.state.x_m == pytest.approx(0.25 * 11, abs=0.01) and monitor.snapshots == 10
-    assert rx.conflict(0.115, messages.STATE_MESSAGES) is not None             # a conflict, and yet ...
-    assert monitor.conflict(0.115) is None                                     # ... told apart: the ECU solves on
+    return monitor
