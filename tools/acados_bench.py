@@ -10,13 +10,14 @@ enters the project's environment or process:
 - the solver: tools/acados_ocp.py builds the project's OCP (the project's own model, RK4
   map, costs, rows, bounds and HPIPM options) with acados, in that venv, cached per
   solver cache key;
-- the run: that solver lives in a subprocess with its own dynamic linker namespace, so
-  the two libhpipm.so never meet. The bench process sends it "solve step i" and runs the
-  project's step i next to it, the order alternating step by step, so both solvers meet
-  the same load, the same inputs (x_0, p, the warm start) and, with 35 ms gaps, the
-  same cold caches. Each process times only its own C calls (perf_counter around them,
-  the stage-wise setting of acados' inputs before the timed calls), so the pipe and the
-  other solver's work are in no one's figures.
+- the run: the bench process loads that solver itself, into a linker namespace of its own
+  (tools/acados_native.py: dlmopen), so the two libhpipm.so never meet although both run in
+  one process. Step i of the project and step i of acados run next to each other, the order
+  alternating step by step, so both solvers meet the same load, the same inputs (x_0, p,
+  the warm start) and, with 35 ms gaps, the same cold caches. Only the C calls are timed
+  (perf_counter around each; acados' inputs are set stage by stage before its timed calls).
+  (An earlier version ran acados in a subprocess fed over a pipe: each hand-over woke the
+  other process, mostly on the other core, and both QPs ran 1.5-4x slower than alone.)
 """
 
 from __future__ import annotations
@@ -27,13 +28,16 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 import venv
 from pathlib import Path
 
 import numpy as np
 
 from ecu import blasfeo, codegen
+from ecu import layout as L
 from tools import solver_bench
+from tools.acados_ocp import BIG
 
 READY_TIMEOUT_S = 900.0     # the first acados build (render, compile the model functions and the solver)
 
@@ -79,54 +83,80 @@ def _prune(root: Path, controller: str, keep: Path) -> None:
 
 
 class AcadosRival:
-    """The acados solver of `ctrl`'s problem in its subprocess, fed the recorded steps."""
+    """The acados solver of `ctrl`'s problem in this process, fed the recorded steps."""
 
     def __init__(self, ctrl, steps: list, progress: bool = True):
         say = (lambda m: print(f"[solver-bench acados] {m}", file=sys.stderr, flush=True)) if progress else (lambda m: None)
         root = codegen.cache_root()
         python = environment(root, say)
-        self.lay = ctrl.layout
+        self.lay = lay = ctrl.layout
         build_dir = root / f"acados-{ctrl.name}-{codegen.cache_key(ctrl.name)}"
         build_dir.mkdir(parents=True, exist_ok=True)
+        _prune(root, ctrl.name, keep=build_dir)
+        say(f"building the {ctrl.name} OCP with acados in {build_dir} (cached) ...")
+        lib_dir = _library_dir(python)
+        env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]), LD_LIBRARY_PATH=str(lib_dir))
+        log = build_dir / "worker.log"
+        with open(log, "w") as log_file:
+            try:
+                r = subprocess.run([str(python), "-m", "tools.acados_ocp", str(build_dir), ctrl.name], stdout=subprocess.PIPE,
+                                   stderr=log_file, text=True, env=env, timeout=READY_TIMEOUT_S)
+            except subprocess.TimeoutExpired as exc:
+                raise RivalError(f"the acados build took over {READY_TIMEOUT_S:.0f} s; {log}") from exc
+        lines = r.stdout.strip().splitlines()
+        hello = json.loads(lines[-1]) if r.returncode == 0 and lines else {}
+        if not hello.get("ready"):
+            tail = log.read_text().strip().splitlines()[-3:]
+            raise RivalError(f"the acados build failed (rc {r.returncode}); {log}: {tail}")
+        lib = Path(hello["lib"])
+        from tools.acados_native import NamespaceError, NativeAcados, shim
+        try:
+            self.solver = NativeAcados(shim(build_dir, lib_dir, lib), lib, hello["model"], lay, hello["mu0"])
+        except NamespaceError as exc:
+            raise RivalError(str(exc)) from exc
         c = ctrl._c
-        x0, p = [], []
-        for step in steps:
+        self.steps = []
+        for step in steps:          # each step's inputs ready before the run: none of this is timed
             c.meas[:] = step.meas
             if c.online():
                 raise RivalError("online() failed on a recorded step")
-            x0.append(c.x0.copy())
-            p.append(c.p.copy())
-        inputs = build_dir / f"inputs-{os.getpid()}.npz"
-        np.savez(inputs, x0=np.array(x0), p=np.array(p), w0=np.array([s.w0 for s in steps]),
-                 w_ref=np.array([s.w0 + s.dw for s in steps]))
-        env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]), OPENBLAS_NUM_THREADS="1",
-                   LD_LIBRARY_PATH=str(_library_dir(python)))
-        self._log = build_dir / "worker.log"
-        _prune(root, ctrl.name, keep=build_dir)
-        say(f"building the {ctrl.name} OCP with acados in {build_dir} (cached) ...")
-        self._log_file = open(self._log, "w")
-        self._proc = subprocess.Popen([str(python), "-m", "tools.acados_ocp", str(build_dir), str(inputs), ctrl.name],
-                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._log_file,
-                                      text=True, env=env)
-        self._inputs = inputs
-        hello = self._read()
-        if not hello.get("ready"):
-            raise RivalError(f"the acados worker did not start: {hello}")
+            self.steps.append(_inputs(lay, c.x0.copy(), c.p.copy(), step.w0, step.w0 + step.dw))
+        ul, uu = lay.control_bounds()
+        self._ul0, self._uu0 = ul.copy(), np.where(np.isfinite(uu), uu, BIG)
+        self._ul0[lay.nc:] = self._uu0[lay.nc:] = 0.0           # no path rows on x_0: its slack is unused
+        self._lh0, self._uh0 = np.full(lay.npath, -BIG), np.full(lay.npath, BIG)
         self.results = {}
 
-    def _read(self) -> dict:
-        line = self._proc.stdout.readline()
-        if not line:
-            self._proc.wait(5)
-            tail = self._log.read_text().strip().splitlines()[-3:] if self._log.exists() else []
-            raise RivalError(f"the acados worker stopped (rc {self._proc.returncode}); {self._log}: {tail}")
-        return json.loads(line)
-
     def solve(self, i: int, gap_s: float) -> None:
-        self._proc.stdin.write(f"solve {i} {gap_s}\n")
-        self._proc.stdin.flush()
-        self.results.setdefault(gap_s, []).append(self._read())
-
+        """Step i: set the warm start, p and the stage-0 bounds (not timed), sleep gap_s, then
+        the preparation and the feedback, each timed around its C call."""
+        s, lay, a = self.steps[i], self.lay, self.solver
+        for k in range(lay.N + 1):
+            a.set_out(k, b"x", s["X"][k])
+            a.set_params(k, s["P"][k])
+            if k < lay.N:
+                a.set_out(k, b"u", s["U"][k])
+        for field, v in ((b"lbu", self._ul0), (b"ubu", self._uu0), (b"lh", self._lh0), (b"uh", self._uh0),
+                         (b"lbx", s["x0"]), (b"ubx", s["x0"])):
+            a.set_bounds(0, field, v)
+        if gap_s > 0:
+            time.sleep(gap_s)
+        perf = time.perf_counter
+        t0 = perf()
+        a.run_phase(1)
+        t1 = perf()
+        status = a.run_phase(2)
+        t2 = perf()
+        Xs = np.array([a.get_out(k, b"x", lay.nx) for k in range(lay.N + 1)])
+        Us = np.array([a.get_out(k, b"u", lay.nu) for k in range(lay.N)])
+        ok = status == 0
+        dX = np.abs(Xs - s["Xr"])
+        r = {"prep_ms": (t1 - t0) * 1e3, "feedback_ms": (t2 - t1) * 1e3, "qp_ms": a.stat("time_qp") * 1e3,
+             "qp_iter": a.qp_iterations(), "status": int(status),
+             "diff": float(np.max(np.abs(lay.join(Xs, Us) - s["w_ref"]))) if ok else float("inf"),
+             "steer_diff_rad": float(dX[:, 6].max()) if ok else float("inf"),
+             "brake_diff_nm": (float(dX[:, 11:15].max()) * L.TORQUE_SCALE_NM if lay.has_brakes else 0.0) if ok else float("inf")}
+        self.results.setdefault(gap_s, []).append(r)
     def take(self, out: dict, regime: str) -> dict:
         """The figures of one regime into out (acados_* keys, ratios); returns its times per phase."""
         rs = self.results.pop(solver_bench.REGIMES[regime])
@@ -147,12 +177,16 @@ class AcadosRival:
         return t
 
     def close(self) -> None:
-        try:
-            if self._proc.poll() is None:
-                self._proc.stdin.write("quit\n")
-                self._proc.stdin.flush()
-                self._proc.wait(10)
-        except (OSError, subprocess.TimeoutExpired):
-            self._proc.kill()
-        self._log_file.close()
-        self._inputs.unlink(missing_ok=True)
+        """The namespace stays mapped until the process ends (glibc cannot unload a dlmopen
+        namespace holding its own libc safely)."""
+
+
+def _inputs(lay, x0, p, w0, w_ref) -> dict:
+    """acados' per-stage inputs of one recorded step: warm start, stage parameters (p and the
+    stage's reference, ecu.ocp.stage_refs), x_0, and the recorded solution to compare with."""
+    from ecu.ocp import stage_refs
+    X, U = lay.split(w0)
+    P = [np.ascontiguousarray(np.concatenate([p, np.array(stage_refs(p, max(k, 1)), dtype=float)])) for k in range(lay.N + 1)]
+    Xr, _ = lay.split(w_ref)
+    return {"X": [np.ascontiguousarray(x, dtype=float) for x in X], "U": [np.ascontiguousarray(u, dtype=float) for u in U],
+            "P": P, "x0": np.ascontiguousarray(x0), "Xr": Xr, "w_ref": w_ref}

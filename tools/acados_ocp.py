@@ -2,20 +2,15 @@
 
 This module runs only inside the benchmark's own environment (tools/acados_bench.py creates
 it under the build cache: comma-deps-acados with its own casadi and HPIPM), never in the
-project's, as a subprocess:  python -m tools.acados_ocp BUILD_DIR INPUTS.npz CONTROLLER
+project's, as a subprocess that only builds:  python -m tools.acados_ocp BUILD_DIR CONTROLLER
+It prints one JSON line: the solver library, the model name and HPIPM's mu0 (an option acados
+takes at run time). The solves run in the bench's process (tools/acados_native.py).
 
 The same problem as ecu.ocp, from the project's own code: the RK4 map F of ecu.ocp.build_nlp
 as DISCRETE dynamics, the stage costs of ecu.stagewise (EXTERNAL cost with their Gauss-Newton
 Hessian as the custom Hessian), the soft path rows (minus the stage's slack control) as h <= 0
 on stages 1..N-1, the same boxes; SQP-RTI, partial condensing at N2 = N, HPIPM with the
 project's mode, tolerance, mu0 and iteration cap, no QP warm start.
-
-Protocol: one line per request on stdin, one JSON line per answer on stdout.
-  "solve I GAP_S"  sleep GAP_S, then step I of the inputs: set the warm start, p and the
-                   stage-0 bounds (not timed), preparation (rti_phase 1) and feedback
-                   (rti_phase 2) each timed around its C call; answer prep_ms, feedback_ms,
-                   qp_ms (acados' own QP timer), qp_iter, status, diff (max |w - w_recorded|).
-  "quit"
 """
 
 from __future__ import annotations
@@ -24,7 +19,6 @@ import fcntl
 import json
 import os
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -118,8 +112,6 @@ def build(build_dir: Path, name: str = "planar"):
             (build_dir / ".built").touch()
     finally:
         os.chdir(cwd)
-    if "hpipm_mu0" in s:
-        solver.options_set("qp_mu0", float(s["hpipm_mu0"]))
     return solver, lay
 
 
@@ -140,61 +132,18 @@ class _stdout_to:
         os.close(self.saved)
 
 
-def solve_step(solver, lay, x0, p, w0, w_ref, gap_s: float) -> dict:
-    from ecu import layout as L
-    from ecu.ocp import stage_refs
-    X, U = lay.split(w0)
-    for k in range(lay.N + 1):
-        solver.set(k, "x", X[k])
-        q = np.array(stage_refs(p, max(k, 1)), dtype=float)
-        solver.set(k, "p", np.concatenate([p, q]))
-        if k < lay.N:
-            solver.set(k, "u", U[k])
-    ul, uu = lay.control_bounds()
-    ul0, uu0 = ul.copy(), np.where(np.isfinite(uu), uu, BIG)
-    ul0[lay.nc:] = uu0[lay.nc:] = 0.0                      # no path rows on x_0: its slack is unused
-    solver.constraints_set(0, "lbu", ul0)
-    solver.constraints_set(0, "ubu", uu0)
-    solver.constraints_set(0, "lh", np.full(lay.npath, -BIG))
-    solver.constraints_set(0, "uh", np.full(lay.npath, BIG))
-    solver.constraints_set(0, "lbx", x0)
-    solver.constraints_set(0, "ubx", x0)
-    if gap_s > 0:
-        time.sleep(gap_s)
-    perf = time.perf_counter
-    solver.options_set("rti_phase", 1)
-    t0 = perf()
-    solver.solve()
-    t1 = perf()
-    solver.options_set("rti_phase", 2)
-    t2 = perf()
-    status = solver.solve()
-    t3 = perf()
-    Xs = np.array([solver.get(k, "x") for k in range(lay.N + 1)])
-    Us = np.array([solver.get(k, "u") for k in range(lay.N)])
-    Xr, _ = lay.split(w_ref)
-    dX = np.abs(Xs - Xr)
-    ok = status == 0
-    diff = float(np.max(np.abs(lay.join(Xs, Us) - w_ref))) if ok else float("inf")
-    steer = float(dX[:, 6].max()) if ok else float("inf")
-    brake = float(dX[:, 11:15].max()) * L.TORQUE_SCALE_NM if ok and lay.has_brakes else (0.0 if ok else float("inf"))
-    return {"prep_ms": (t1 - t0) * 1e3, "feedback_ms": (t3 - t2) * 1e3,
-            "qp_ms": float(np.ravel(solver.get_stats("time_qp"))[0]) * 1e3, "qp_iter": int(np.sum(solver.get_stats("qp_iter"))),
-            "status": int(status), "diff": diff, "steer_diff_rad": steer, "brake_diff_nm": brake}
-
-
 def main(argv) -> int:
-    build_dir, inputs, name = Path(argv[0]), Path(argv[1]), argv[2]
+    """Build (or find the cached build) and say where the solver library is; the bench process
+    loads it itself (tools/acados_native.py), so nothing is solved here."""
+    build_dir, name = Path(argv[0]), argv[1]
     solver, lay = build(build_dir, name)
-    with np.load(inputs) as z:
-        x0, p, w0, w_ref = z["x0"], z["p"], z["w0"], z["w_ref"]
-    print(json.dumps({"ready": True, "steps": len(w0)}), flush=True)
-    for line in sys.stdin:
-        parts = line.split()
-        if not parts or parts[0] == "quit":
-            break
-        i, gap = int(parts[1]), float(parts[2])
-        print(json.dumps(solve_step(solver, lay, x0[i], p[i], w0[i], w_ref[i], gap)), flush=True)
+    model = "hil_" + name.replace("-", "_")
+    lib = build_dir / "c_generated_code" / f"libacados_ocp_solver_{model}.so"
+    if not lib.exists():
+        raise SystemExit(f"no {lib} after the acados build")
+    from ecu.calibration import load_tuning
+    mu0 = load_tuning().solver.get("hpipm_mu0")
+    print(json.dumps({"ready": True, "lib": str(lib), "model": model, "mu0": mu0}), flush=True)
     return 0
 
 
