@@ -142,17 +142,19 @@ class AcadosRival:
         if gap_s > 0:
             time.sleep(gap_s)
         perf = time.perf_counter
+        switches = solver_bench.involuntary_switches()
         t0 = perf()
         a.run_phase(1)
         t1 = perf()
         status = a.run_phase(2)
         t2 = perf()
+        preempted = solver_bench.involuntary_switches() != switches
         Xs = np.array([a.get_out(k, b"x", lay.nx) for k in range(lay.N + 1)])
         Us = np.array([a.get_out(k, b"u", lay.nu) for k in range(lay.N)])
         ok = status == 0
         dX = np.abs(Xs - s["Xr"])
         r = {"prep_ms": (t1 - t0) * 1e3, "feedback_ms": (t2 - t1) * 1e3, "qp_ms": a.stat("time_qp") * 1e3,
-             "qp_iter": a.qp_iterations(), "status": int(status),
+             "qp_iter": a.qp_iterations(), "status": int(status), "preempted": preempted,
              "diff": float(np.max(np.abs(lay.join(Xs, Us) - s["w_ref"]))) if ok else float("inf"),
              "steer_diff_rad": float(dX[:, 6].max()) if ok else float("inf"),
              "brake_diff_nm": (float(dX[:, 11:15].max()) * L.TORQUE_SCALE_NM if lay.has_brakes else 0.0) if ok else float("inf")}
@@ -169,6 +171,7 @@ class AcadosRival:
         it = np.array([r["qp_iter"] for r in rs])
         out["acados_qp_iterations_p50"] = float(np.median(it))
         out["acados_qp_iterations_max"] = int(it.max())
+        out[f"acados_{regime}_preempted_solves"] = sum(r["preempted"] for r in rs)
         failed = sum(r["status"] != 0 for r in rs)
         out["acados_failed_solves"] = out.get("acados_failed_solves", 0) + failed
         for key, name in (("diff", "acados_max_solution_diff"), ("steer_diff_rad", "acados_max_steer_diff_rad"),

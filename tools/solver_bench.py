@@ -16,12 +16,17 @@
    must give the same solutions.
 
 Only the C calls are timed (time.perf_counter around each foreign call, as the ECU does).
+On a shared machine a solve the scheduler interrupts takes a time slice of someone else's
+(4-5 ms here, load 3-6 on 2 cores): each regime counts its solves with an involuntary context
+switch in them (`{regime}_preempted_solves`, getrusage of the thread), so a figure can be told
+apart from the load it met.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import resource
 import sys
 import time
 from dataclasses import dataclass
@@ -66,8 +71,13 @@ def record(controller_name: str, scenario: str = "nominal", controller=None, pro
     return ctrl, steps
 
 
+def involuntary_switches() -> int:
+    """The calling thread's involuntary context switches so far (preemptions)."""
+    return resource.getrusage(resource.RUSAGE_THREAD).ru_nivcsw
+
+
 def solve_step(ctrl, i: int, step: Step, gap_s: float) -> tuple[dict, int, float]:
-    """One recorded step again: (phase times [ms], QP iterations, max |dw - recorded|)."""
+    """One recorded step again: (phase times [ms] and preempted 0/1, QP iterations, max |dw - recorded|)."""
     c, nx = ctrl._c, ctrl.layout.nx
     perf = time.perf_counter
     if gap_s > 0:
@@ -76,6 +86,7 @@ def solve_step(ctrl, i: int, step: Step, gap_s: float) -> tuple[dict, int, float
     if c.online():                  # the preparation's x_0 and p from the snapshot (not timed:
         raise RuntimeError(f"step {i}: online() failed")   # the ECU does it before the prep)
     c.w0[:] = step.w0
+    switches = involuntary_switches()
     t0 = perf()
     rc_prep = c.prep()
     t1 = perf()
@@ -85,10 +96,12 @@ def solve_step(ctrl, i: int, step: Step, gap_s: float) -> tuple[dict, int, float
     t2 = perf()
     rc_qp = c.qp()
     t3 = perf()
+    preempted = involuntary_switches() != switches
     if rc_prep or rc_online:
         raise RuntimeError(f"step {i}: prep rc {rc_prep}, online rc {rc_online}")
     c.lib.hil_qp_stats(c._stats)
-    times = {"prep": (t1 - t0) * 1e3, "qp": (t3 - t2) * 1e3, "feedback": (t3 - t1) * 1e3, "solve": (t3 - t0) * 1e3}
+    times = {"prep": (t1 - t0) * 1e3, "qp": (t3 - t2) * 1e3, "feedback": (t3 - t1) * 1e3, "solve": (t3 - t0) * 1e3,
+             "preempted": preempted}
     diff = float(np.max(np.abs(c.dw - step.dw))) if rc_qp == 0 else float("inf")
     return times, int(c._stats[1]), diff
 
@@ -99,6 +112,7 @@ def replay(ctrl, steps: list[Step], gap_s: float, other=None, progress: bool = F
     order alternating step by step), so that both meet the same load."""
     times = {phase: np.empty(len(steps)) for phase in PHASES}
     qp_iterations = np.empty(len(steps), dtype=int)
+    preempted = np.zeros(len(steps), dtype=bool)
     max_diff = 0.0
     from tqdm import tqdm
     for i, step in enumerate(tqdm(steps, desc=desc, unit="solve", file=sys.stderr, disable=not progress, leave=False)):
@@ -109,8 +123,9 @@ def replay(ctrl, steps: list[Step], gap_s: float, other=None, progress: bool = F
             other(i, gap_s)
         for phase in PHASES:
             times[phase][i] = t[phase]
+        preempted[i] = t["preempted"]
         max_diff = max(max_diff, diff)
-    return {"times_ms": times, "qp_iterations": qp_iterations, "max_solution_diff": max_diff}
+    return {"times_ms": times, "qp_iterations": qp_iterations, "max_solution_diff": max_diff, "preempted": preempted}
 
 
 def summarise(out: dict, prefix: str, times: dict) -> None:
@@ -167,6 +182,7 @@ def bench(controller_name: str = "planar", scenario: str = "nominal", controller
             out["qp_iterations_p50"] = float(np.median(r["qp_iterations"]))
             out["qp_iterations_max"] = int(r["qp_iterations"].max())
             out["max_solution_diff"] = max(out.get("max_solution_diff", 0.0), r["max_solution_diff"])
+            out[f"{regime}_preempted_solves"] = int(r["preempted"].sum())
             if rival is not None:
                 series[f"acados {regime}"] = rival.take(out, regime)
     finally:
@@ -192,6 +208,9 @@ def format_table(r: dict) -> str:
             for phase in PHASES:
                 lines.append(f"{who:<8}{regime:<8}{phase:<10}" + "".join(f"{r[f'{prefix}{regime}_{phase}_ms_{s}']:>9.3f}"
                                                                        for s in ("p50", "p99", "max")))
+    lines.append("solves preempted (an involuntary context switch inside the timed calls): " + ", ".join(
+        f"{who}{regime} {r[f'{prefix}{regime}_preempted_solves']}" for who, prefix in (("", ""), ("acados ", "acados_"))
+        for regime in REGIMES if f"{prefix}{regime}_preempted_solves" in r))
     if "ratio_warm_p50" in r:
         lines.append("project / acados, whole solve: " + ", ".join(
             f"{regime} p50 {r[f'ratio_{regime}_p50']:.2f} p99 {r[f'ratio_{regime}_p99']:.2f}" for regime in REGIMES))
