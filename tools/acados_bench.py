@@ -17,7 +17,14 @@ enters the project's environment or process:
   the warm start) and, with 35 ms gaps, the same cold caches. Only the C calls are timed
   (perf_counter around each; acados' inputs are set stage by stage before its timed calls).
   (An earlier version ran acados in a subprocess fed over a pipe: each hand-over woke the
-  other process, mostly on the other core, and both QPs ran 1.5-4x slower than alone.)
+  other process; under the other jobs' load both QPs ran 1.5-4x slower than alone, together,
+  so the ratios held; `*_preempted_solves` now counts the solves the scheduler interrupted.)
+
+The solutions differ most in the brake: at the configured tolerance (1e-4) up to 20 N m of
+brake torque and 0.23 kN m/s of brake-torque rate at stage 0 (nominal replay, mu0 100), since
+retune 3's linear brake cost leaves the QP flat along Tb_cal >= 0 and two IPMs stop at
+different points of it; with both at 1e-8 the brake agrees within 0.43 N m and the steering
+within 3e-6 rad: the same problem.
 """
 
 from __future__ import annotations
