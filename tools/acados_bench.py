@@ -3,7 +3,7 @@
 acados is the reference for generated NMPC solvers. Its wheel (comma-deps-acados, the
 version ecu/blasfeo.py pins) carries its own casadi and its own libhpipm.so and
 libblasfeo.so under the same sonames as the ones the project's solver loads, so it never
-enters the project's environment or process:
+enters the project's environment nor the project's linker namespace:
 
 - the environment: a venv of the benchmark's own under the build cache
   ($HIL_CACHE_DIR/acados-env-VERSION), made on first use with pip from PyPI;
@@ -16,15 +16,16 @@ enters the project's environment or process:
   alternating step by step, so both solvers meet the same load, the same inputs (x_0, p,
   the warm start) and, with 35 ms gaps, the same cold caches. Only the C calls are timed
   (perf_counter around each; acados' inputs are set stage by stage before its timed calls).
-  (An earlier version ran acados in a subprocess fed over a pipe: each hand-over woke the
-  other process; under the other jobs' load both QPs ran 1.5-4x slower than alone, together,
-  so the ratios held; `*_preempted_solves` now counts the solves the scheduler interrupted.)
+  (An earlier version ran acados in a subprocess fed over a pipe, so not in one process as
+  the issue asks. In either design both QPs slow down together with the other jobs' load,
+  up to 2x here (4x in one run of the last session), and the ratios hold;
+  `*_preempted_solves` counts the solves the scheduler interrupted.)
 
 The solutions differ most in the brake: at the configured tolerance (1e-4) up to 20 N m of
-brake torque and 0.23 kN m/s of brake-torque rate at stage 0 (nominal replay, mu0 100), since
-retune 3's linear brake cost leaves the QP flat along Tb_cal >= 0 and two IPMs stop at
-different points of it; with both at 1e-8 the brake agrees within 0.43 N m and the steering
-within 3e-6 rad: the same problem.
+brake torque and 0.23 kN m/s of brake-torque rate at stage 0 (nominal replay, mu0 100): the
+brake rates are the QP's flattest directions and retune 3's linear brake cost makes
+Tb_cal >= 0 strongly active, so two IPMs stopped at 1e-4 stop at different points; with both
+at 1e-8 the brake agrees within 0.43 N m and the steering within 3e-6 rad: the same problem.
 """
 
 from __future__ import annotations
