@@ -26,6 +26,32 @@ def test_replay_reproduces_the_recorded_steps_in_both_regimes(recorded):
         assert np.allclose(t["solve"], t["prep"] + t["feedback"])
 
 
+def test_a_solve_the_scheduler_interrupts_is_counted_as_preempted(recorded):
+    """Another runnable thread on this CPU while a solve runs: the solve must count as preempted."""
+    import os
+    import threading
+    import time
+    ctrl, steps = recorded
+    cpu = min(os.sched_getaffinity(0))
+    saved = os.sched_getaffinity(0)
+    stop = time.monotonic() + 2.0
+
+    def spin():
+        os.sched_setaffinity(0, {cpu})
+        while time.monotonic() < stop:
+            pass
+
+    os.sched_setaffinity(0, {cpu})
+    t = threading.Thread(target=spin)
+    try:
+        t.start()
+        r = solver_bench.replay(ctrl, steps * 3, 0.0)
+    finally:
+        t.join()
+        os.sched_setaffinity(0, saved)
+    assert r["preempted"].shape == (len(steps) * 3,) and r["preempted"].any()
+
+
 def test_a_changed_problem_shows_in_the_solution_check(recorded):
     ctrl, steps = recorded
     shifted = [solver_bench.Step(s.meas.copy(), s.w0.copy(), s.dw + 1e-3) for s in steps[:5]]
@@ -52,6 +78,7 @@ def test_cli_json_has_every_figure_of_both_regimes(tmp_path, capsys, recorded):
             for stat in ("p50", "p99", "max"):
                 assert r[f"{regime}_{phase}_ms_{stat}"] > 0
     assert r["solves"] == 20 and r["max_solution_diff"] < 1e-9 and r["qp_iterations_max"] >= r["qp_iterations_p50"]
+    assert all(0 <= r[f"{regime}_preempted_solves"] <= 20 for regime in ("warm", "cold"))
     assert (tmp_path / "p.png").stat().st_size > 0
 
 
