@@ -18,6 +18,7 @@ naming it (fminf) are found. dlmopen refuses RTLD_GLOBAL, so that is the only wa
 from __future__ import annotations
 
 import ctypes
+import os
 import subprocess
 from pathlib import Path
 
@@ -44,16 +45,17 @@ def shim(build_dir: Path, lib_dir: Path, solver_lib: Path) -> Path:
     out = build_dir / "libhil_acados_ns.so"
     if out.exists() and out.stat().st_mtime >= solver_lib.stat().st_mtime:
         return out
-    src = build_dir / "hil_acados_ns.c"
+    src, tmp = build_dir / f"hil_acados_ns-{os.getpid()}.c", Path(f"{out}.{os.getpid()}")   # two benches may build at once
     src.write_text("/* root of the acados linker namespace (tools/acados_native.py) */\n")
     name = solver_lib.name[3:-3]             # libX.so -> X
-    cmd = ["gcc", "-shared", "-fPIC", str(src), "-o", str(out) + ".tmp", "-Wl,--no-as-needed",
+    cmd = ["gcc", "-shared", "-fPIC", str(src), "-o", str(tmp), "-Wl,--no-as-needed",
            f"-L{lib_dir}", f"-L{solver_lib.parent}", f"-l{name}", "-lacados", "-lhpipm", "-lblasfeo",
            "-lqpOASES_e", "-lm", f"-Wl,--disable-new-dtags,-rpath,{lib_dir}:{solver_lib.parent}"]
     r = subprocess.run(cmd, capture_output=True, text=True)
+    src.unlink(missing_ok=True)
     if r.returncode != 0:
         raise NamespaceError(f"building the acados namespace root failed: {r.stderr.strip()[-300:]}")
-    Path(str(out) + ".tmp").rename(out)
+    tmp.rename(out)
     return out
 
 
