@@ -241,11 +241,18 @@ class Receiver:
                 # the followed stream was silent longer than the window: take the first frame whose counter
                 # a periodic sender could have reached in the gap (not one running ahead of it, as a replay
                 # or a forged stream does); after twice the window, any frame
-                if 0 < e2e.counter_delta(state.counter, counter) <= round(gap / period) + 1 or gap > 2 * COUNTER_WINDOW_PERIODS * period:
+                delta = e2e.counter_delta(state.counter, counter)
+                if 0 < delta <= round(gap / period) + 1 or gap > 2 * COUNTER_WINDOW_PERIODS * period:
                     self.resyncs += 1
-                    resynced = True
                     state.recent.clear()
                     state.newcomer = None
+                    if 0 < delta <= round(gap / period) + 1:
+                        # the counter the followed sender reached in the gap (< 16 periods: unambiguous): the
+                        # stream's position goes on, and so does its rhythm. A receiver that stalled (the
+                        # machine, not the sender) keeps the phase it knew instead of anchoring on its backlog
+                        advance = delta
+                    else:
+                        resynced = True                  # any frame after a long silence: a new phase
                 else:
                     state.newcomer = counter
                     self.rejected["counter_jump"] += 1

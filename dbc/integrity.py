@@ -17,9 +17,9 @@ Conflict (a counted reject kind of the receiver):
 
 Rhythm (real time only, the messages a receiver is told to watch): a periodic sender never sends a
 frame before its slot. The slot of a frame is the earliest arrival phase (reception time - stream
-position x period) of the last RHYTHM_WINDOW_FRAMES frames accepted (a frame a little early counts
-at the slot: the slot never moves earlier, so frames slipping in within the tolerance cannot walk
-it), plus its position x period; a frame that would continue the stream but arrives more than
+position x period) of the last RHYTHM_WINDOW_FRAMES frames accepted (a frame a little early moves
+the slot earlier by RHYTHM_SLOT_DESCENT_PERIODS at most, so the slot finds the jitter's floor but
+frames slipping in within the tolerance cannot walk it quickly), plus its position x period; a frame that would continue the stream but arrives more than
 RHYTHM_EARLY_PERIODS of a period before its slot is not the followed sender's (judged once
 RHYTHM_MIN_FRAMES spaced frames gave the phase): refused as `early` and counted as an intruder (not
 a conflict: the followed stream stays intact and is not held). A sender that pre-empts every counter
@@ -52,6 +52,12 @@ RHYTHM_MIN_FRAMES = 4           # judged once this many frames, each half a peri
                                 # backlog in a burst, each frame less late than the one before)
 RHYTHM_REANCHOR_FRAMES = 3      # early frames in a row, following each other, alone: the sender's new phase (within the
                                 # receiver's forward counter window of 3, dbc.codec.COUNTER_MAX_DELTA)
+RHYTHM_SLOT_DESCENT_PERIODS = 0.01  # a frame taken before its slot (within the tolerance) moves the slot earlier by at most
+                                # this much of a period (0.1 ms VEH_*, 0.35 ms commands): an anchor taken from the first
+                                # few frames is above the stream's true earliest phase by their jitter (the hour's soak:
+                                # 1-2.6 ms), and a slot that never moved earlier refused genuine frames at the jitter's floor;
+                                # a forger slipping in within the tolerance needs 75 frames, each a payload conflict, to
+                                # walk the slot the 0.75 period a counter pre-emption needs
 
 # plausibility tolerances: sensor noise (plant/params noise_*: 0.02 m, 0.001 rad, 0.0005 rad, 3 sigma),
 # signal quantisation (x 2 mm) and the trapezoidal integration error over the sample gap, with room
@@ -106,10 +112,10 @@ class Rhythm:
             self.reanchors += 1
             self.reset()
         self._early_run, self._early_last = 0, None
-        # a frame a little before the slot is taken but does not move the phase earlier: frames slipping in
-        # just within the tolerance (a forger that was late) cannot walk the slot towards a forged stream
+        # a frame a little before the slot is taken and moves the slot earlier by RHYTHM_SLOT_DESCENT_PERIODS at most:
+        # the jitter's floor is found, and frames slipping in within the tolerance cannot walk it towards a forger
         settled = self._spaced >= RHYTHM_MIN_FRAMES
-        self.phases.append(max(phase, min(self.phases)) if settled else phase)
+        self.phases.append(max(phase, min(self.phases) - RHYTHM_SLOT_DESCENT_PERIODS * period_s) if settled else phase)
         if self._last_s is None or now - self._last_s >= 0.5 * period_s:
             self._spaced += 1
         self._last_s = now

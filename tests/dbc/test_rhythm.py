@@ -23,8 +23,37 @@ def test_on_time_and_late_frames_pass_and_one_before_its_slot_by_more_than_the_t
     assert not r.early(1, 0.010 + 0.004, PERIOD)        # 4 ms late
     assert not r.early(2, 0.020, PERIOD)
     assert r.early(3, 0.030 - TOL - 1e-4, PERIOD)       # just beyond the tolerance before its slot
-    assert not r.early(3, 0.030 - TOL + 1e-4, PERIOD)   # just within it: taken, but the slot does not move earlier ...
-    assert r.early(4, 0.040 - TOL - 1e-4, PERIOD)       # ... so frames slipping in cannot walk it towards a forger
+    assert not r.early(3, 0.030 - TOL + 1e-4, PERIOD)   # just within it: taken, and the slot moves earlier by ...
+    step = integrity.RHYTHM_SLOT_DESCENT_PERIODS * PERIOD
+    assert r.early(4, 0.040 - TOL - step - 1e-4, PERIOD)   # ... one descent step at most: no walking it towards a forger
+
+
+def test_frames_slipping_in_within_the_tolerance_need_dozens_of_frames_to_walk_the_slot_a_pre_emption_away():
+    r = integrity.Rhythm()
+    for k in range(8):
+        assert not r.early(k, k * PERIOD, PERIOD)      # the phase: 0
+    assert r.early(8, 8 * PERIOD - PERIOD + 1e-4, PERIOD)   # a counter pre-emption (a period early) is refused
+    k, target = 8, -(1.0 - integrity.RHYTHM_EARLY_PERIODS) * PERIOD
+    while min(r.phases) > target and k < 1000:         # each frame as early as the tolerance lets it be taken
+        assert not r.early(k, k * PERIOD + min(r.phases) - TOL + 1e-6, PERIOD)
+        k += 1
+    walked = k - 8
+    assert walked >= 0.75 / integrity.RHYTHM_SLOT_DESCENT_PERIODS - 1   # 75 frames, each a genuine counter taken (a conflict)
+
+
+def test_an_anchor_above_the_jitter_floor_moves_down_and_no_genuine_frame_is_refused():
+    # the hour's soak at 2580 s: after a resync the phase was anchored on 4 frames, ~1 ms above where the
+    # stream's frames really arrived, and a frame 2.57 ms before that anchor (at the jitter's floor) was refused
+    import numpy as np
+    rng = np.random.default_rng(7)
+    r = integrity.Rhythm()
+    for k in range(integrity.RHYTHM_MIN_FRAMES):
+        assert not r.early(k, k * PERIOD + 0.0, PERIOD)
+    jitter = rng.uniform(-0.0026, 0.0004, 6000)        # arrivals 2.6 ms before to 0.4 ms after the anchor
+    refused = [k for k, j in enumerate(jitter, start=integrity.RHYTHM_MIN_FRAMES)
+               if r.early(k, k * PERIOD + j, PERIOD)]
+    assert refused == [] and r.reanchors == 0
+    assert r.early(10_000, 10_000 * PERIOD - 0.0026 - TOL - 1e-4, PERIOD)   # and it still judges: the floor, less the tolerance
 
 
 def test_a_sender_pre_empting_every_counter_is_refused_and_the_genuine_stream_followed():
