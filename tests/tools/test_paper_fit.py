@@ -31,3 +31,23 @@ def test_family_scales_c2_and_keeps_the_paper_set_values(tmp_path):
     w70 = load_scenario(str(tmp_path / "paperfit_s3_w70.toml"))
     assert w70.wind_speed_mps == pytest.approx(70 / 3.6)
     assert load_scenario(str(tmp_path / "paperfit_s2_mu05.toml")).mu == 0.5
+
+
+def test_rms_normalisations_of_a_trace_match_a_hand_calculation(tmp_path, synth):
+    # the campaign report's RMS-normalisation lines (tools.paper_fit.rms_normalisations) stopped with a
+    # TypeError once; here on the synthetic trace (tests/tools/synth_trace.py), checked by hand
+    import numpy as np
+    import synth_trace as synth_mod
+
+    from dbc.reference import lane_change_reference
+    from tools.paper_fit import rms_normalisations
+    path = synth_mod.write_log(tmp_path / "run.log", synth.messages, candump_style=True)
+    out = rms_normalisations(path)
+    assert len(out) == 7 and all(len(v) == 3 and all(np.isfinite(v)) for v in out.values())
+    info = synth.info
+    y_ref, _, _ = lane_change_reference(synth.x, synth_mod.SPEED, info.ref_amplitude_m, info.ref_slope_per_m,
+                                        info.ref_inflection_x_m)
+    w = synth.x >= info.trigger_x_m
+    e = (synth.y - y_ref)[w]
+    ours = np.sqrt(np.mean(e ** 2)) / np.max(np.abs(y_ref[w])) * 100.0
+    assert out["RMS / max abs(ref) (ours)"][0] == pytest.approx(ours, rel=0.02)   # signal quantisation on the bus
