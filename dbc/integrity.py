@@ -19,15 +19,17 @@ Rhythm (real time only, the messages a receiver is told to watch): a periodic se
 frame before its slot. The slot of a frame is the earliest arrival phase (reception time - stream
 position x period) of the last RHYTHM_WINDOW_FRAMES frames accepted (a frame a little early moves
 the slot earlier by RHYTHM_SLOT_DESCENT_PERIODS at most, so the slot finds the jitter's floor but
-frames slipping in within the tolerance cannot walk it quickly), plus its position x period; a frame that would continue the stream but arrives more than
-RHYTHM_EARLY_PERIODS of a period before its slot is not the followed sender's (judged once
+frames slipping in within the tolerance cannot walk it quickly), plus its position x period; a
+frame that would continue the stream but arrives more than RHYTHM_EARLY_PERIODS of a period
+before its slot is not the followed sender's (judged once
 RHYTHM_MIN_FRAMES spaced frames gave the phase): refused as `early` and counted as an intruder (not
 a conflict: the followed stream stays intact and is not held). A sender that pre-empts every counter
 (sends counter + 1 right after the genuine frame) is refused that way, and the genuine frame, at its
 slot, is taken. RHYTHM_REANCHOR_FRAMES early frames in a row that follow each other with nothing of
 the followed stream between them are the same sender at a new phase (it caught up after being late,
 or restarted its schedule): followed from the last of them. A forger interleaves with the genuine
-stream and never gets there.
+stream and never gets there. A gap resync whose counter the followed sender could have reached in
+the gap keeps the stream's position and phase (a receiver that stalled is not a new phase).
 
 Plausibility: a state sample must agree with the last accepted one (position against speed x
 time, yaw against yaw rate, steering angle against its rate limit), within the tolerances below;

@@ -342,16 +342,19 @@ def test_the_ecu_holds_on_its_plan_under_a_conflict_or_a_few_lost_samples_then_f
     assert rt._degraded(False, STATE_STALE_S + 0.001, "bus down (closed)") == (None, None)
 
 
+def _straight_state(k, x):
+    """The state sample of plant step 10 k: straight ahead at 25 m/s, at x (a forger's is elsewhere)."""
+    from dbc.contract import VehicleState
+    return VehicleState(plant_step=10 * k, sim_time_s=0.01 * k, vx_mps=25.0, vy_mps=0.0, yaw_rate_radps=0.0, yaw_rad=0.0,
+                        x_m=x, y_m=0.0, road_wheel_angle_rad=0.0, brake_torque_nm=(0.0,) * 4,
+                        wheel_speed_radps=(80.0,) * 4, ax_mps2=0.0, ay_mps2=0.0, drive_torque_nm=0.0)
+
+
 def test_the_input_monitor_refuses_an_implausible_sample_and_reports_a_conflict():
 
     from dbc import messages
     from dbc.codec import Packer
-    from dbc.contract import VehicleState
-
-    def state(k, x):
-        return VehicleState(plant_step=10 * k, sim_time_s=0.01 * k, vx_mps=25.0, vy_mps=0.0, yaw_rate_radps=0.0, yaw_rad=0.0,
-                            x_m=x, y_m=0.0, road_wheel_angle_rad=0.0, brake_torque_nm=(0.0,) * 4,
-                            wheel_speed_radps=(80.0,) * 4, ax_mps2=0.0, ay_mps2=0.0, drive_torque_nm=0.0)
+    state = _straight_state
 
     packer, now = Packer(), [0.0]
     frames = []
@@ -376,12 +379,7 @@ def test_the_input_monitor_keeps_the_genuine_samples_under_a_conflict_it_tells_a
 
     from dbc import messages
     from dbc.codec import Packer
-    from dbc.contract import VehicleState
-
-    def state(k, x):
-        return VehicleState(plant_step=10 * k, sim_time_s=0.01 * k, vx_mps=25.0, vy_mps=0.0, yaw_rate_radps=0.0, yaw_rad=0.0,
-                            x_m=x, y_m=0.0, road_wheel_angle_rad=0.0, brake_torque_nm=(0.0,) * 4,
-                            wheel_speed_radps=(80.0,) * 4, ax_mps2=0.0, ay_mps2=0.0, drive_torque_nm=0.0)
+    state = _straight_state
 
     packer, now = Packer(), [0.0]
     frames = []

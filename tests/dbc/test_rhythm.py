@@ -154,3 +154,29 @@ def test_a_backlog_delivered_in_a_burst_at_the_start_does_not_cost_the_frames_af
     assert not any(r.early(k, 0.200 + k * 1e-5, PERIOD) for k in range(20))
     assert not any(r.early(k, k * PERIOD, PERIOD) for k in range(21, 40))
     assert r.early(40, 40 * PERIOD - 0.005, PERIOD)           # and then judged
+
+
+def test_a_receiver_that_stalled_keeps_the_streams_phase_and_refuses_none_of_its_frames():
+    # the ECU stalled 72 ms (the machine, as in the hour's soak): the frames queued meanwhile come in a
+    # burst, then the stream goes on at its old phase. A gap resync whose counter the sender could have
+    # reached keeps the position and the phase; anchoring anew on the burst and the next few (1 ms late)
+    # frames refused the later ones at the jitter's floor
+    rx, p = Receiver(rhythm=("VEH_DYN",)), Packer()
+    for k in range(20):
+        assert rx.feed(_dyn(p, k, 25.0), now=k * PERIOD)
+    burst = [rx.feed(_dyn(p, k, 25.0), now=0.262 + (k - 20) * 1e-5) for k in range(20, 26)]
+    late = [rx.feed(_dyn(p, k, 25.0), now=k * PERIOD + 0.001) for k in range(26, 30)]
+    floor = [rx.feed(_dyn(p, k, 25.0), now=k * PERIOD - 0.002) for k in range(30, 40)]
+    assert all(burst) and all(late) and all(floor)
+    assert rx.resyncs == 1 and rx.rejected_total == 0 and rx.lost_frames == 0
+    assert rx.feed(_dyn(p, 40, 5.0), now=40 * PERIOD - 0.002 - TOL - 0.001) is None   # and it still judges
+    assert rx.rejected["early"] == 1
+
+
+def test_a_gap_resync_counts_the_frames_lost_in_the_gap():
+    rx, p = Receiver(rhythm=("VEH_DYN",)), Packer()
+    for k in range(10):
+        rx.feed(_dyn(p, k, 25.0), now=k * PERIOD)
+    assert rx.feed(_dyn(p, 15, 25.0), now=15 * PERIOD)     # frames 10-14 never came (50 ms + a period of silence)
+    assert rx.resyncs == 1 and rx.lost_frames == 5
+    assert all(rx.feed(_dyn(p, k, 25.0), now=k * PERIOD) for k in range(16, 30)) and rx.rejected_total == 0
