@@ -14,7 +14,7 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-from dbc.busenv import free_port, parse_spec, resolve, start_loopback_server, stop_server
+from dbc.busenv import BusSpecError, free_port, parse_spec, resolve, start_loopback_server, stop_server
 
 __all__ = ["bus_for_run", "free_port", "run_session"]
 PY = sys.executable
@@ -32,10 +32,17 @@ def bus_for_run(spec: str, servers: list | None = None, log_path=None):
         return
     from dbc import loopback
     port = parse_spec(spec).port
+    any_port = ":" not in spec               # "loopback": a bus of the run's own, on whichever port is free
     if loopback.is_listening(port):          # somebody else's bus: use a private one instead
         port = free_port()
     with loopback.run_token():
-        proc = start_loopback_server(port, log_path=log_path)
+        try:
+            proc = start_loopback_server(port, log_path=log_path)
+        except BusSpecError:
+            if not any_port:
+                raise
+            port = free_port()               # taken between the check and the bind (another run starting)
+            proc = start_loopback_server(port, log_path=log_path)
         if servers is not None:
             servers.append(proc)
         try:

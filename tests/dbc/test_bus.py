@@ -185,3 +185,24 @@ def test_auto_takes_vcan0_when_usable_or_brought_up_else_loopback_and_says_which
     assert busenv.resolve("auto", bring_up=lambda channel: (True, f"{channel} brought up"), prefix="hil demo: ") == "socketcan:vcan0"
     assert capsys.readouterr().err.splitlines() == ["bus auto -> loopback (no SocketCAN here)",
                                                     "hil demo: bus auto -> socketcan:vcan0 (vcan0 brought up)"]
+
+
+def test_a_runs_own_loopback_bus_moves_to_a_free_port_when_the_default_is_taken_at_the_bind(monkeypatch):
+    # another run's server took the default port between the check and the bind (two runs starting at once:
+    # the replay test failed that way); a run given an explicit port keeps the one-line error
+    import socket
+
+    from dbc import loopback
+    from tools.session import bus_for_run
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        taken = holder.getsockname()[1]
+        monkeypatch.setattr(loopback, "DEFAULT_PORT", taken)
+        monkeypatch.setattr(loopback, "is_listening", lambda port, *a, **k: False)   # the check saw it free
+        with bus_for_run("loopback") as spec:
+            assert spec.startswith("loopback:") and spec != f"loopback:{taken}"
+            assert parse_spec(spec).port != taken
+        with pytest.raises(BusSpecError, match="other port"):
+            with bus_for_run(f"loopback:{taken}"):
+                pass
