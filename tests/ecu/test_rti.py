@@ -48,13 +48,23 @@ def test_prepare_plus_feedback_is_one_sqpmethod_step_over_a_closed_loop(controll
         # two IPMs at 1e-8 stop up to 1.9e-3 kN m/s apart there (measured over this loop), both 1.6e-3 from
         # qpOASES's active-set answer with the earlier weights; everything else agreed to 6.8e-5 (tb_cal).
         # A wrong box or bound moves the plan far more (a copy without the Tb_cal bounds: 7.3e-4 rad)
+        # The last interval's brake rates (and the terminal torques they move) are priced only by the rate
+        # weight and the terminal quadratic: with the rate weight at 1e-8 (retune 4) they are the flattest
+        # directions of all, and the two IPMs stop up to 7.2e-3 kN m/s (0.1 % of the limit) apart there,
+        # x_N's Tb_cal 2.5e-4 kN m, while every other brake rate agrees to 4.8e-7: those keep 5e-3, the
+        # last ones are held to 1e-2 (kN m/s; kN m for x_N's torques).
         steer = [lay.x_index(j) + 6 for j in range(lay.N + 1)]
         rates = np.zeros(x.size, bool)
         for j in range(lay.N):
             rates[lay.u_index(j) + 1:lay.u_index(j) + len(lay.controls)] = True   # d_tb_* (none for a bicycle)
+        flat = np.zeros(x.size, bool)
+        if lay.has_brakes:
+            flat[lay.u_index(lay.N - 1) + 1:lay.u_index(lay.N - 1) + len(lay.controls)] = True
+            flat[lay.x_index(lay.N) + 7:lay.x_index(lay.N) + 15] = True
         np.testing.assert_allclose(x[steer], x_ref[steer], rtol=0, atol=1e-6)
-        np.testing.assert_allclose(x[rates], x_ref[rates], rtol=0, atol=5e-3)
-        np.testing.assert_allclose(x[~rates], x_ref[~rates], rtol=0, atol=2e-4)
+        np.testing.assert_allclose(x[flat], x_ref[flat], rtol=0, atol=1e-2)
+        np.testing.assert_allclose(x[rates & ~flat], x_ref[rates & ~flat], rtol=0, atol=5e-3)
+        np.testing.assert_allclose(x[~rates & ~flat], x_ref[~rates & ~flat], rtol=0, atol=2e-4)
         angle, tb = ctrl.command(1)
         sim.set_command(angle, tb)
         for _ in range(35):
