@@ -18,6 +18,8 @@ import numpy as np
 import pytest
 from ecu_cases import scenario, state
 
+from ecu.layout import TS
+
 
 @pytest.mark.parametrize("name", ["planar", "nl-bicycle"])
 def test_prepare_plus_feedback_is_one_sqpmethod_step_over_a_closed_loop(controllers, name):
@@ -50,19 +52,22 @@ def test_prepare_plus_feedback_is_one_sqpmethod_step_over_a_closed_loop(controll
         # A wrong box or bound moves the plan far more (a copy without the Tb_cal bounds: 7.3e-4 rad)
         # The last interval's brake rates (and the terminal torques they move) are priced only by the rate
         # weight and the terminal quadratic: with the rate weight at 1e-8 (retune 4) they are the flattest
-        # directions of all, and the two IPMs stop up to 7.2e-3 kN m/s (0.1 % of the limit) apart there,
-        # x_N's Tb_cal 2.5e-4 kN m, while every other brake rate agrees to 4.8e-7: those keep 5e-3, the
-        # last ones are held to 1e-2 (kN m/s; kN m for x_N's torques).
+        # directions of all, and the two IPMs stop up to 7.2e-3 kN m/s (mu0 100) / 1.04e-2 (mu0 30) apart
+        # there, while every other brake rate agrees to 4.8e-7. Those last rates are held to what moves the
+        # torque by 1 N m over the interval (1e-3 kN m / TS = 2.9e-2 kN m/s, 0.4 % of the limit); x_N's
+        # torques to 1e-3 kN m.
         steer = [lay.x_index(j) + 6 for j in range(lay.N + 1)]
         rates = np.zeros(x.size, bool)
         for j in range(lay.N):
             rates[lay.u_index(j) + 1:lay.u_index(j) + len(lay.controls)] = True   # d_tb_* (none for a bicycle)
-        flat = np.zeros(x.size, bool)
+        last_rates, terminal = np.zeros(x.size, bool), np.zeros(x.size, bool)
         if lay.has_brakes:
-            flat[lay.u_index(lay.N - 1) + 1:lay.u_index(lay.N - 1) + len(lay.controls)] = True
-            flat[lay.x_index(lay.N) + 7:lay.x_index(lay.N) + 15] = True
+            last_rates[lay.u_index(lay.N - 1) + 1:lay.u_index(lay.N - 1) + len(lay.controls)] = True
+            terminal[lay.x_index(lay.N) + 7:lay.x_index(lay.N) + 15] = True
+        flat = last_rates | terminal
         np.testing.assert_allclose(x[steer], x_ref[steer], rtol=0, atol=1e-6)
-        np.testing.assert_allclose(x[flat], x_ref[flat], rtol=0, atol=1e-2)
+        np.testing.assert_allclose(x[last_rates], x_ref[last_rates], rtol=0, atol=1e-3 / TS)
+        np.testing.assert_allclose(x[terminal], x_ref[terminal], rtol=0, atol=1e-3)
         np.testing.assert_allclose(x[rates & ~flat], x_ref[rates & ~flat], rtol=0, atol=5e-3)
         np.testing.assert_allclose(x[~rates & ~flat], x_ref[~rates & ~flat], rtol=0, atol=2e-4)
         angle, tb = ctrl.command(1)
