@@ -149,12 +149,12 @@ def free_port() -> int:
 
 
 def start_loopback_server(port: int, idle_exit_s: float | None = None, detached: bool = False,
-                          timeout_s: float = SERVER_START_TIMEOUT_S, log_path=None) -> subprocess.Popen:
+                          timeout_s: float = SERVER_START_TIMEOUT_S, log_path=None, popen=subprocess.Popen) -> subprocess.Popen:
     """The one launcher of a loopback bus server (`python -m dbc.loopback`) on 127.0.0.1:port.
     Returns once it listens. idle_exit_s None: it runs until stopped (the caller terminates it);
     detached: its own session and no pipe to this process, so it outlives it (it then stops by
-    itself idle_exit_s after its last client); log_path: where it logs refused clients. BusSpecError if
-    it does not come up."""
+    itself idle_exit_s after its last client); log_path: where it logs refused clients; popen: what
+    starts it (subprocess.Popen's interface: a campaign worker's zygote). BusSpecError if it does not come up."""
     args = [sys.executable, "-m", "dbc.loopback", "--port", str(port),
             "--idle-exit-s", str(-1 if idle_exit_s is None else idle_exit_s),
             *(("--log", str(log_path)) if log_path else ())]
@@ -168,7 +168,7 @@ def start_loopback_server(port: int, idle_exit_s: float | None = None, detached:
                 raise BusSpecError(f"{problem}; is the port taken? try --bus loopback:<other port>")
             time.sleep(0.05)
         return proc
-    proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    proc = popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     ready, _, _ = select.select([proc.stdout], [], [], timeout_s)
     line = proc.stdout.readline() if ready else ""
     if not line.startswith("loopback bus ready"):      # not `"ready" in line`: "Address already in use"

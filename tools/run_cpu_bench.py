@@ -2,11 +2,14 @@
 and the campaign task itself: session plus trace analysis), to see why two runs at once do or
 do not fit on two cores. A run is real processes on a real loopback bus, as `hil campaign` runs it.
 
-    python -m tools.run_cpu_bench [--scenario set1_v090] [--controller planar] [--repeat 1] [--json]
+    python -m tools.run_cpu_bench [--scenario set1_v090] [--controller planar] [--repeat 1] [--no-zygote] [--json]
 
+As on a campaign worker, the run's processes are forked from a zygote (tools.zygote) started
+before the measured runs; --no-zygote starts each as a fresh interpreter (the real-time paths do).
 Per-process figures are sampled from /proc every SAMPLE_S (so each may be short by up to that
-much of its shutdown); `children_total_s` is the exact total of the run's processes
-(RUSAGE_CHILDREN) and `run_wall_s` the run's wall time; `cores` = CPU seconds / wall seconds.
+much of its shutdown); `children_total_s` is the exact total of the run's processes (from
+RUSAGE_CHILDREN, or as the forked ones report it at exit) and `run_wall_s` the run's wall time;
+`cores` = CPU seconds / wall seconds.
 """
 
 import argparse
@@ -22,10 +25,14 @@ import psutil
 SAMPLE_S = 0.02
 ROLES = (("dbc.loopback", "bus_server"), ("record", "recorder"), ("ecu.cli", "ecu"), ("plant.cli", "plant"),
          ("faults", "gateway"))
+FORKED_ROLES = {"hil-bus": "bus_server", "hil-recorder": "recorder", "hil-ecu": "ecu", "hil-plant": "plant",
+                "hil-tool": "gateway"}      # tools.zygote names its children so
 
 
-def _role(cmdline) -> str:
-    text = " ".join(cmdline or ())
+def _role(child) -> str:
+    if child.name() in FORKED_ROLES:
+        return FORKED_ROLES[child.name()]
+    text = " ".join(child.cmdline() or ())
     return next((role for needle, role in ROLES if needle in text), "other")
 
 
@@ -35,18 +42,21 @@ class CpuSampler(threading.Thread):
     def __init__(self):
         super().__init__(daemon=True)
         self.seen = {}              # pid -> [role, cpu_s]
+        self.before = {c.pid for c in psutil.Process().children(recursive=True)}   # the zygote, not the run's
         self._done = threading.Event()
 
     def run(self):
         me = psutil.Process()
         while not self._done.is_set():
             for child in me.children(recursive=True):
+                if child.pid in self.before:
+                    continue
                 try:
                     with child.oneshot():
                         times = child.cpu_times()
                         entry = self.seen.setdefault(child.pid, ["other", 0.0])
                         if entry[0] == "other":        # seen between fork and exec: name it once it has its command line
-                            entry[0] = _role(child.cmdline())
+                            entry[0] = _role(child)
                         entry[1] = max(entry[1], times.user + times.system)
                 except psutil.Error:
                     pass
@@ -81,8 +91,8 @@ def one_run(scenario: str, controller: str, out_dir) -> dict:
     row = run_spec(spec, out_dir)
     per_role = sampler.stop()
     wall = time.monotonic() - t0
-    children = _children_cpu_s() - kids0
     task = _self_cpu_s() - self0
+    children = row["cpu_s"] - task if "cpu_s" in row else _children_cpu_s() - kids0    # run_spec's count: forked ones too
     figures = {role: round(cpu, 2) for role, cpu in sorted(per_role.items())}
     total = children + task
     return {"scenario": scenario, "controller": controller, "ok": row["ok"], "error": row.get("error"),
@@ -96,6 +106,7 @@ def main(argv=None) -> int:
     parser.add_argument("--scenario", default="set1_v090")
     parser.add_argument("--controller", default="planar")
     parser.add_argument("--repeat", type=int, default=1)
+    parser.add_argument("--no-zygote", action="store_true", help="start each process as a fresh interpreter")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     if args.repeat < 1:
@@ -103,6 +114,9 @@ def main(argv=None) -> int:
         return 2
     from ecu import codegen
     codegen.build(args.controller, progress=True)       # never inside the measured run
+    if not args.no_zygote:
+        from tools import zygote
+        print(zygote.install(), file=sys.stderr)
     rows = []
     with tempfile.TemporaryDirectory(prefix="hil-cpu-") as tmp:
         for i in range(args.repeat):

@@ -156,19 +156,37 @@ def _attempt(run_dir: Path) -> int:
 
 
 def _reap(run_dir: Path) -> None:
-    """A retried run: stop what a dead worker's attempt left running in this run directory."""
+    """A retried run: stop what a dead worker's attempt left running in this run directory: the
+    processes in its pid file (tools.session.note_pid; a forked one's command line is its zygote's)
+    and any whose command line names the directory."""
     import psutil
+
+    from tools.session import PIDS_FILE
     me = os.getpid()
+    victims = []
+    pids = run_dir / PIDS_FILE
+    for line in (pids.read_text().splitlines() if pids.exists() else ()):
+        try:
+            pid, started = int(line.split()[0]), float(line.split()[1])
+            proc = psutil.Process(pid)
+            if abs(proc.create_time() - started) < 0.01:          # the same process, not a reused pid
+                victims.append(proc)
+        except (ValueError, IndexError, psutil.Error):
+            pass
     for proc in psutil.process_iter(["pid", "cmdline"]):
         if proc.info["pid"] != me and any(str(run_dir) in part for part in (proc.info["cmdline"] or ())):
-            try:
-                proc.kill()
-            except psutil.Error:
-                pass
+            victims.append(proc)
+    for proc in victims:
+        try:
+            proc.kill()
+        except psutil.Error:
+            pass
+    pids.unlink(missing_ok=True)
 
 
 def _cpu_s() -> float:
-    """CPU seconds of this process and its finished children (the run's processes, once waited for)."""
+    """CPU seconds of this thread and its process's finished children (the run's processes once
+    waited for, unless forked from the zygote: those report their own, run_session's forked_cpu_s)."""
     own, kids = resource.getrusage(resource.RUSAGE_THREAD), resource.getrusage(resource.RUSAGE_CHILDREN)
     return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
@@ -182,7 +200,9 @@ def run_spec(spec: dict, run_dir: str, plant_timeout_s: float = 300.0) -> dict:
     attempts = _attempt(run_dir)
     if attempts > 1:
         _reap(run_dir)
-    t0, cpu0 = time.monotonic(), _cpu_s()
+    else:
+        (run_dir / ".pids").unlink(missing_ok=True)      # a resumed campaign's earlier start of this run
+    t0, cpu0, forked_cpu_s = time.monotonic(), _cpu_s(), 0.0
     name = spec["scenario"]["name"]
     try:
         scenario_path, params_path = materialise(spec, run_dir)
@@ -196,6 +216,7 @@ def run_spec(spec: dict, run_dir: str, plant_timeout_s: float = 300.0) -> dict:
             run = run_session(f"loopback:{free_port()}", str(scenario_path), spec["controller"], run_dir,
                               lockstep=spec.get("lockstep", True), plant_args=plant_args,
                               plant_timeout_s=plant_timeout_s, **extra)
+        forked_cpu_s = sum(run.get("forked_cpu_s", {}).values())
         if run["plant"] is None or run["plant"].get("error") or run["ecu"] is None:
             why = (run["plant"] or {}).get("error") or refusal(run_dir)
             raise RuntimeError(why or f"run incomplete; logs in {run_dir}")
@@ -215,7 +236,7 @@ def run_spec(spec: dict, run_dir: str, plant_timeout_s: float = 300.0) -> dict:
                   "traceback": traceback.format_exc(limit=3)}
     result.update(spec_hash=spec_hash(spec), calibration=spec.get("calibration"), seed=spec.get("seed"),
                   attempts=attempts, host=os.uname().nodename, run_dir=str(run_dir),
-                  wall_s=round(time.monotonic() - t0, 2), cpu_s=round(_cpu_s() - cpu0, 2))
+                  wall_s=round(time.monotonic() - t0, 2), cpu_s=round(_cpu_s() - cpu0 + forked_cpu_s, 2))
     (run_dir / "result.json").write_text(json.dumps(result, indent=1, default=str))
     (run_dir / ".attempts").unlink(missing_ok=True)
     return result

@@ -15,9 +15,11 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from dbc.busenv import free_port, parse_spec, resolve, start_loopback_server, stop_server
+from tools import zygote
 
 __all__ = ["bus_for_run", "free_port", "run_session"]
 PY = sys.executable
+PIDS_FILE = ".pids"         # in the run directory: "pid start-time" of each process the run started (runspec._reap)
 
 
 @contextmanager
@@ -35,7 +37,9 @@ def bus_for_run(spec: str, servers: list | None = None, log_path=None):
     if loopback.is_listening(port):          # somebody else's bus: use a private one instead
         port = free_port()
     with loopback.run_token():
-        proc = start_loopback_server(port, log_path=log_path)
+        proc = start_loopback_server(port, log_path=log_path, popen=zygote.popen)
+        if log_path is not None:
+            note_pid(Path(log_path).parent, proc)
         if servers is not None:
             servers.append(proc)
         try:
@@ -69,9 +73,24 @@ def secure_profile(on: bool = True):
         shutil.rmtree(keydir, ignore_errors=True)
 
 
+def note_pid(run_dir: Path, proc) -> None:
+    """Append the process to the run's pid file: a forked run process's command line is its
+    zygote's, so a retried run finds what its dead worker left by these (runspec._reap)."""
+    import psutil
+    try:
+        started = psutil.Process(proc.pid).create_time()
+    except psutil.Error:
+        return
+    with open(run_dir / PIDS_FILE, "a") as f:
+        f.write(f"{proc.pid} {started}\n")
+
+
 def _start(args, log_path: Path, **kw):
+    """One of the run's processes (forked from the worker's zygote when it has one, tools.zygote)."""
     log = open(log_path, "w")
-    return subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, text=True, **kw), log
+    proc = zygote.popen(args, stdout=log, stderr=subprocess.STDOUT, text=True, **kw)
+    note_pid(log_path.parent, proc)
+    return proc, log
 
 
 def _wait_for_line(path: Path, needle: str, proc, timeout_s: float) -> None:
@@ -201,6 +220,12 @@ def run_session(bus_spec: str, scenario: str, controller: str, out_dir, lockstep
     for key in ("ecu_summary", "plant_summary", "gateway_summary"):
         p = paths[key]
         result[key.replace("_summary", "")] = json.loads(p.read_text()) if p.exists() else None
+    # CPU seconds of the processes forked from a zygote (not in this process's RUSAGE_CHILDREN), by role
+    forked = [(zygote.ROLES.get(p.args[2], "other"), p.cpu_s) for p in [proc for proc, _ in procs] + servers
+              if getattr(p, "cpu_s", None) is not None]
+    result["forked_cpu_s"] = {}
+    for role, cpu_s in forked:
+        result["forked_cpu_s"][role] = round(result["forked_cpu_s"].get(role, 0.0) + cpu_s, 3)
     result["plant_returncode"] = plant.returncode
     result["ecu_returncode"] = ecu.returncode
     result["events"] = events
