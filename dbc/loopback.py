@@ -34,6 +34,7 @@ DEFAULT_PORT = 54701
 HOST = "127.0.0.1"      # never anything but loopback (docs/can-contract.md §5)
 TOKEN_ENV = "HIL_BUS_TOKEN"   # the per-run token, from the starting process to its children
 TOKEN_PATH = "bus/"           # a client names the server as ws://127.0.0.1:PORT/bus/TOKEN
+SHUTDOWN_POLL_S = 0.05        # serve_forever's poll: a stop waits up to this long (a campaign stops one per run)
 
 
 def new_token() -> str:
@@ -160,7 +161,7 @@ def serve(port: int = DEFAULT_PORT, idle_exit_s: float | None = 5.0, channel: st
         with os.fdopen(fd, "w") as f:
             f.write(token)
     signal.signal(signal.SIGTERM, _terminate)     # a normal stop: the token file goes with the server
-    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2}, daemon=True)
+    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": SHUTDOWN_POLL_S}, daemon=True)
     thread.start()
     print(f"loopback bus ready on ws://{HOST}:{port}/ ({sched})", flush=True)
     idle_since = time.monotonic()

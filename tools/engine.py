@@ -3,7 +3,10 @@ per core, one run at a time each) or an existing scheduler (`dask scheduler` + `
 dask-jobqueue, dask-kubernetes). Each task is one run (tools.runspec.run_spec).
 
 A worker builds the solvers it lacks through the build cache when it joins (SolverPlugin) and
-says so once. A worker that dies loses only its run: the scheduler starts it again elsewhere,
+says so once; it then starts its zygote (tools.zygote), from which each run's processes are forked
+with their modules already imported. Forking needs a non-daemonic worker: the LocalCluster's are
+(distributed.worker.daemon false); a `dask worker` under a nanny needs
+DASK_DISTRIBUTED__WORKER__DAEMON=False for it, else its runs start fresh interpreters, as it says. A worker that dies loses only its run: the scheduler starts it again elsewhere,
 once (allowed-failures = 1 on the LocalCluster; set DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES=1
 where the scheduler is started by hand), and the row says `attempts: 2`.
 """
@@ -40,18 +43,23 @@ class SolverPlugin(WorkerPlugin):
         built = [c for c in self.controllers if not codegen.artifact_dir(c).joinpath(f"lib{codegen.LIB_NAME}.so").exists()]
         for controller in self.controllers:
             codegen.build(controller, progress=False)
+        from tools import zygote
         self.note = (f"worker {worker.address}: built {', '.join(built)} in {time.monotonic() - t0:.0f} s" if built
                      else f"worker {worker.address}: solvers {', '.join(self.controllers)} from the build cache")
+        self.note += "; " + zygote.install()
         worker.hil_solver_note = self.note
 
     def teardown(self, worker):
         import psutil
+
+        from tools import zygote
+        zygote.uninstall()
         for child in psutil.Process().children(recursive=True):
-            if "distributed" not in " ".join(child.cmdline() or ()):   # runs' processes, not Dask's own
-                try:
+            try:   # runs' processes (forked ones are named hil-*), not Dask's own
+                if child.name().startswith(zygote.NAME_PREFIX) or "distributed" not in " ".join(child.cmdline() or ()):
                     child.terminate()
-                except psutil.Error:
-                    pass
+            except psutil.Error:
+                pass
 
 
 def _note(dask_worker):
@@ -73,6 +81,9 @@ class Engine:
             self.client = Client(self.scheduler, timeout=CONNECT_TIMEOUT_S)
         else:
             n = self.workers_wanted or os.cpu_count() or 1
+            # non-daemonic workers may fork their runs from a zygote; the nanny reads this whenever it
+            # (re)starts one, so it holds while the engine runs
+            self._daemon_config = dask.config.set({"distributed.worker.daemon": False})
             with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_FAILURES}):
                 self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
                                             dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR)
@@ -90,6 +101,7 @@ class Engine:
         finally:
             if self.cluster is not None:
                 self.cluster.close()
+                self._daemon_config.__exit__(None, None, None)
         return False
 
     @property

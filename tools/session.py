@@ -100,7 +100,7 @@ def _wait_for_line(path: Path, needle: str, proc, timeout_s: float) -> None:
             return
         if proc.poll() is not None:
             raise RuntimeError(f"{path.stem} exited early: {path.read_text(errors='replace')[-800:]}")
-        time.sleep(0.05)
+        time.sleep(0.01)           # a forked process is ready within tens of ms: a coarse poll would dominate
     raise RuntimeError(f"{path.stem} did not report '{needle}' within {timeout_s:.0f} s")
 
 

@@ -31,6 +31,8 @@ ROLES = {"dbc.loopback": "bus", "tools.record": "recorder", "ecu.cli": "ecu", "p
 NAME_PREFIX = "hil-"         # /proc/PID/comm of a forked run process: hil-ecu, hil-plant, hil-recorder, hil-bus
 START_ENV = {"OPENBLAS_NUM_THREADS": "1"}     # read once when numpy loads OpenBLAS: must hold in the zygote itself
 
+OFF_ENV = "HIL_ZYGOTE"        # =0: no zygote, every run process a fresh interpreter (to compare; a workaround)
+
 _active: "Zygote | None" = None
 
 
@@ -89,6 +91,8 @@ def install(preload=PRELOAD) -> str:
     global _active
     if _active is not None:
         return "run processes forked from this worker's zygote"
+    if os.environ.get(OFF_ENV) == "0":
+        return f"run processes start fresh interpreters ({OFF_ENV}=0)"
     if multiprocessing.current_process().daemon:
         return ("run processes start fresh interpreters: this worker is daemonic "
                 "(set DASK_DISTRIBUTED__WORKER__DAEMON=False for its zygote)")
@@ -260,6 +264,7 @@ def _child(module: str, argv: list, env: dict, fds, report) -> None:
     except OSError:
         pass
     sys.argv = [module, *argv]
+    sys.modules.pop(module, None)    # as under `python -m`: the module runs as __main__ only (and runpy does not warn)
     code, interrupted = 0, False
     try:
         runpy.run_module(module, run_name="__main__", alter_sys=True)

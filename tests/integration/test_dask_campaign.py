@@ -45,6 +45,28 @@ def _cmdline(proc) -> str:
         return ""
 
 
+def _is_plant(proc) -> bool:
+    """A run's plant: `python -m plant.cli`, or forked from the worker's zygote (named hil-plant)."""
+    try:
+        return proc.name() == "hil-plant" or " -m plant.cli " in _cmdline(proc)   # not the zygote: it preloads plant.cli
+    except psutil.Error:
+        return False
+
+
+def _alive_from_pid_files(out: Path) -> list:
+    """The run processes (tools.session's pid files) still running: forked ones carry no run path."""
+    alive = []
+    for pids in out.glob("runs/*/.pids"):
+        for line in pids.read_text().splitlines():
+            pid, started = int(line.split()[0]), float(line.split()[1])
+            try:
+                if abs(psutil.Process(pid).create_time() - started) < 0.01:
+                    alive.append((pids.parent.name, pid))
+            except psutil.Error:
+                pass
+    return alive
+
+
 def _hil(*args, **kw):
     return subprocess.Popen([PY, "-m", "tools.cli", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
@@ -92,17 +114,19 @@ def test_external_cluster_equals_local_cluster_run_by_run_and_survives_a_killed_
     summary = json.loads(out)
     assert set(summary) == {"runs", "failed", "wall_s", "runs_per_s", "workers", "results", "table"}
     assert summary["runs"] == 6 and summary["failed"] == 0 and summary["workers"] == 2 and summary["runs_per_s"] > 0
+    assert err.count("forked from this worker's zygote") == 2, err[-2000:]
 
     remote = _hil("campaign", "--scenarios", scenarios, "--controllers", "planar", "--scheduler", address,
                   "-o", str(tmp_path / "remote"), "--json")
     victim = psutil.Process(workers[0].pid)
     deadline = time.monotonic() + 120
-    while not any("plant.cli" in _cmdline(c) for c in victim.children(recursive=True)):
+    while not any(_is_plant(c) for c in victim.children(recursive=True)):
         assert time.monotonic() < deadline, "no run started on the first worker"
         time.sleep(0.05)
     victim.kill()                                    # dies in the middle of a run
     out, err = remote.communicate(timeout=300)
     assert remote.returncode == 0, err[-2000:]
+    assert err.count("forked from this worker's zygote") == 2, err[-2000:]       # --no-nanny workers: not daemonic
     summary = json.loads(out)
     assert summary["runs"] == 6 and summary["failed"] == 0
     assert "its worker died; retried (ok)" in err
@@ -130,6 +154,8 @@ def test_ctrl_c_stops_cleanly_and_the_campaign_resumes(tmp_path):
     time.sleep(1.0)
     left = [p for p in psutil.process_iter(["cmdline"]) if str(out) in " ".join(p.info["cmdline"] or ())]
     assert not left, [p.info["cmdline"] for p in left]
+    assert list(out.glob("runs/*/.pids")), "no run recorded its processes"
+    assert not _alive_from_pid_files(out)
     done_before = len(pd.read_parquet(out / "results.parquet").query("ok"))
     assert 1 <= done_before < 6
     again = _hil(*args)
