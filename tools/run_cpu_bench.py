@@ -33,6 +33,8 @@ def _role(child) -> str:
     if child.name() in FORKED_ROLES:
         return FORKED_ROLES[child.name()]
     text = " ".join(child.cmdline() or ())
+    if "multiprocessing.forkserver" in text:      # forked, not yet named: its command line is the zygote's
+        return "other"
     return next((role for needle, role in ROLES if needle in text), "other")
 
 
