@@ -34,6 +34,8 @@ START_ENV = {"OPENBLAS_NUM_THREADS": "1"}     # read once when numpy loads OpenB
 OFF_ENV = "HIL_ZYGOTE"        # =0: no zygote, every run process a fresh interpreter (to compare; a workaround)
 
 _active: "Zygote | None" = None
+_live: set = set()           # forked processes not yet seen to end
+PR_SET_PDEATHSIG = 1         # <sys/prctl.h>
 
 
 class _Fd:
@@ -107,9 +109,19 @@ def _noop() -> None:
     pass
 
 
-def uninstall() -> None:
+def uninstall(grace_s: float = 3.0) -> None:
+    """No more forking here; the processes forked so far that still run get SIGTERM (their normal
+    stop), then SIGKILL after grace_s (a worker closing: Ctrl-C of its campaign)."""
     global _active
     _active = None
+    running = [p for p in list(_live) if p.poll() is None]
+    for proc in running:
+        proc.terminate()
+    for proc in running:
+        try:
+            proc.wait(grace_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
 
 
 def active() -> "Zygote | None":
@@ -195,6 +207,7 @@ class ForkedProcess:
             for fd in opened:
                 os.close(fd)
         self.pid = self._proc.pid
+        _live.add(self)
 
     def poll(self):
         if self.returncode is None and self._proc.exitcode is not None:
@@ -217,6 +230,7 @@ class ForkedProcess:
             pass
         self._report.close()
         self.returncode = code
+        _live.discard(self)
 
     def send_signal(self, sig) -> None:
         if self.poll() is None:
@@ -239,11 +253,26 @@ def _cpu_self_s() -> float:
 
 
 def _child(module: str, argv: list, env: dict, fds, report) -> None:
-    """In the forked child: become `python -m module argv` with this environment and stdio."""
+    """In the forked child: become `python -m module argv` with this environment and stdio. It ends
+    with its worker: SIGTERM once the zygote is gone, which it is as soon as the worker dies, since
+    the child lets go of the zygote's keep-alive pipe (only the worker holds it then)."""
     import atexit
+    import ctypes
     import runpy
     import threading
     import traceback
+    from multiprocessing import forkserver
+    zygote_pid = os.getppid()
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    if os.getppid() != zygote_pid:               # the zygote went between fork and prctl
+        os.kill(os.getpid(), signal.SIGTERM)
+    alive_fd = getattr(forkserver._forkserver, "_forkserver_alive_fd", None)
+    if alive_fd is not None:
+        try:
+            os.close(alive_fd)
+        except OSError:
+            pass
+        forkserver._forkserver._forkserver_alive_fd = None
     for target, fd in enumerate(fds):
         if fd != target:
             os.dup2(fd, target)

@@ -96,3 +96,21 @@ def test_a_forked_lockstep_run_equals_the_same_run_from_fresh_interpreters(tmp_p
     kpis = ("collision", "dtc_m", "overshoot_pct", "settling_s", "ay_max_mps2", "y_nrmse_pct", "beta_max_deg", "d_off_m")
     assert [fresh[k] for k in kpis] == [forked[k] for k in kpis]
     assert fresh["ecu_cycles"] == forked["ecu_cycles"] and forked["cpu_s"] > 0.2     # the forked processes' CPU counted
+
+
+def test_forked_processes_end_when_their_worker_dies():
+    """A worker killed mid-run (SIGKILL: no teardown) takes its zygote and so its runs' processes with it."""
+    code = ("import os, time\nfrom tools import zygote\nfrom dbc import loopback\n"
+            "from dbc.busenv import free_port, start_loopback_server\nzygote.install()\n"
+            "os.environ[loopback.TOKEN_ENV] = loopback.new_token()\n"
+            "server = start_loopback_server(free_port(), popen=zygote.popen)\nprint(server.pid, flush=True)\ntime.sleep(60)\n")
+    worker = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        server = psutil.Process(int(worker.stdout.readline()))
+        assert server.name() == "hil-bus" and server.is_running()
+        worker.kill()
+        worker.wait(10)
+        server.wait(10)                              # psutil.TimeoutExpired if it outlived its worker
+    finally:
+        worker.kill()
+        worker.stdout.close()
