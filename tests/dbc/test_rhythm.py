@@ -23,8 +23,37 @@ def test_on_time_and_late_frames_pass_and_one_before_its_slot_by_more_than_the_t
     assert not r.early(1, 0.010 + 0.004, PERIOD)        # 4 ms late
     assert not r.early(2, 0.020, PERIOD)
     assert r.early(3, 0.030 - TOL - 1e-4, PERIOD)       # just beyond the tolerance before its slot
-    assert not r.early(3, 0.030 - TOL + 1e-4, PERIOD)   # just within it: taken, but the slot does not move earlier ...
-    assert r.early(4, 0.040 - TOL - 1e-4, PERIOD)       # ... so frames slipping in cannot walk it towards a forger
+    assert not r.early(3, 0.030 - TOL + 1e-4, PERIOD)   # just within it: taken, and the slot moves earlier by ...
+    step = integrity.RHYTHM_SLOT_DESCENT_PERIODS * PERIOD
+    assert r.early(4, 0.040 - TOL - step - 1e-4, PERIOD)   # ... one descent step at most: no walking it towards a forger
+
+
+def test_frames_slipping_in_within_the_tolerance_need_dozens_of_frames_to_walk_the_slot_a_pre_emption_away():
+    r = integrity.Rhythm()
+    for k in range(8):
+        assert not r.early(k, k * PERIOD, PERIOD)      # the phase: 0
+    assert r.early(8, 8 * PERIOD - PERIOD + 1e-4, PERIOD)   # a counter pre-emption (a period early) is refused
+    k, target = 8, -(1.0 - integrity.RHYTHM_EARLY_PERIODS) * PERIOD
+    while min(r.phases) > target and k < 1000:         # each frame as early as the tolerance lets it be taken
+        assert not r.early(k, k * PERIOD + min(r.phases) - TOL + 1e-6, PERIOD)
+        k += 1
+    walked = k - 8
+    assert walked >= 0.75 / integrity.RHYTHM_SLOT_DESCENT_PERIODS - 1   # 75 frames, each a genuine counter taken (a conflict)
+
+
+def test_an_anchor_above_the_jitter_floor_moves_down_and_no_genuine_frame_is_refused():
+    # the hour's soak at 2580 s: after a resync the phase was anchored on 4 frames, ~1 ms above where the
+    # stream's frames really arrived, and a frame 2.57 ms before that anchor (at the jitter's floor) was refused
+    import numpy as np
+    rng = np.random.default_rng(7)
+    r = integrity.Rhythm()
+    for k in range(integrity.RHYTHM_MIN_FRAMES):
+        assert not r.early(k, k * PERIOD + 0.0, PERIOD)
+    jitter = rng.uniform(-0.0026, 0.0004, 6000)        # arrivals 2.6 ms before to 0.4 ms after the anchor
+    refused = [k for k, j in enumerate(jitter, start=integrity.RHYTHM_MIN_FRAMES)
+               if r.early(k, k * PERIOD + j, PERIOD)]
+    assert refused == [] and r.reanchors == 0
+    assert r.early(10_000, 10_000 * PERIOD - 0.0026 - TOL - 1e-4, PERIOD)   # and it still judges: the floor, less the tolerance
 
 
 def test_a_sender_pre_empting_every_counter_is_refused_and_the_genuine_stream_followed():
@@ -125,3 +154,29 @@ def test_a_backlog_delivered_in_a_burst_at_the_start_does_not_cost_the_frames_af
     assert not any(r.early(k, 0.200 + k * 1e-5, PERIOD) for k in range(20))
     assert not any(r.early(k, k * PERIOD, PERIOD) for k in range(21, 40))
     assert r.early(40, 40 * PERIOD - 0.005, PERIOD)           # and then judged
+
+
+def test_a_receiver_that_stalled_keeps_the_streams_phase_and_refuses_none_of_its_frames():
+    # the ECU stalled 72 ms (the machine, as in the hour's soak): the frames queued meanwhile come in a
+    # burst, then the stream goes on at its old phase. A gap resync whose counter the sender could have
+    # reached keeps the position and the phase; anchoring anew on the burst and the next few (1 ms late)
+    # frames refused the later ones at the jitter's floor
+    rx, p = Receiver(rhythm=("VEH_DYN",)), Packer()
+    for k in range(20):
+        assert rx.feed(_dyn(p, k, 25.0), now=k * PERIOD)
+    burst = [rx.feed(_dyn(p, k, 25.0), now=0.262 + (k - 20) * 1e-5) for k in range(20, 26)]
+    late = [rx.feed(_dyn(p, k, 25.0), now=k * PERIOD + 0.001) for k in range(26, 30)]
+    floor = [rx.feed(_dyn(p, k, 25.0), now=k * PERIOD - 0.002) for k in range(30, 40)]
+    assert all(burst) and all(late) and all(floor)
+    assert rx.resyncs == 1 and rx.rejected_total == 0 and rx.lost_frames == 0
+    assert rx.feed(_dyn(p, 40, 5.0), now=40 * PERIOD - 0.002 - TOL - 0.001) is None   # and it still judges
+    assert rx.rejected["early"] == 1
+
+
+def test_a_gap_resync_counts_the_frames_lost_in_the_gap():
+    rx, p = Receiver(rhythm=("VEH_DYN",)), Packer()
+    for k in range(10):
+        rx.feed(_dyn(p, k, 25.0), now=k * PERIOD)
+    assert rx.feed(_dyn(p, 15, 25.0), now=15 * PERIOD)     # frames 10-14 never came (50 ms + a period of silence)
+    assert rx.resyncs == 1 and rx.lost_frames == 5
+    assert all(rx.feed(_dyn(p, k, 25.0), now=k * PERIOD) for k in range(16, 30)) and rx.rejected_total == 0
