@@ -6,7 +6,8 @@ A worker builds the solvers it lacks through the build cache when it joins (Solv
 says so once; it then starts its zygote (tools.zygote), from which each run's processes are forked
 with their modules already imported. Forking needs a non-daemonic worker: the LocalCluster's are
 (distributed.worker.daemon false); a `dask worker` under a nanny needs
-DASK_DISTRIBUTED__WORKER__DAEMON=False for it, else its runs start fresh interpreters, as it says. A worker that dies loses only its run: the scheduler starts it again elsewhere,
+DASK_DISTRIBUTED__WORKER__DAEMON=False for it, else its runs start fresh interpreters, as it says.
+A worker that dies loses only its run: the scheduler starts it again elsewhere,
 once (allowed-failures = 1 on the LocalCluster; set DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES=1
 where the scheduler is started by hand), and the row says `attempts: 2`.
 """

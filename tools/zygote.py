@@ -33,7 +33,7 @@ START_ENV = {"OPENBLAS_NUM_THREADS": "1"}     # read once when numpy loads OpenB
 
 OFF_ENV = "HIL_ZYGOTE"        # =0: no zygote, every run process a fresh interpreter (to compare; a workaround)
 
-_active: "Zygote | None" = None
+_active: Zygote | None = None
 _live: set = set()           # forked processes not yet seen to end
 PR_SET_PDEATHSIG = 1         # <sys/prctl.h>
 
@@ -124,7 +124,7 @@ def uninstall(grace_s: float = 3.0) -> None:
             proc.kill()
 
 
-def active() -> "Zygote | None":
+def active() -> Zygote | None:
     return _active
 
 
@@ -282,7 +282,7 @@ def _child(module: str, argv: list, env: dict, fds, report) -> None:
     os.environ.clear()
     os.environ.update(env)
     unbuffered = bool(env.get("PYTHONUNBUFFERED"))
-    sys.stdin = sys.__stdin__ = open(0, "r", closefd=False)
+    sys.stdin = sys.__stdin__ = open(0, closefd=False)
     sys.stdout = sys.__stdout__ = io.TextIOWrapper(open(1, "wb", buffering=0 if unbuffered else -1, closefd=False),
                                                    write_through=unbuffered)
     sys.stderr = sys.__stderr__ = io.TextIOWrapper(open(2, "wb", buffering=0, closefd=False), write_through=True,

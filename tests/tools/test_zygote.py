@@ -54,7 +54,7 @@ def test_a_forked_bus_server_is_a_separate_process_that_admits_only_its_environm
             a.send(can.Message(arbitration_id=0x123, data=b"\x01\x02", is_extended_id=False))
             msg = b.recv(5.0)
             assert msg is not None and msg.arbitration_id == 0x123 and bytes(msg.data) == b"\x01\x02"
-        with pytest.raises(Exception):
+        with pytest.raises(AssertionError, match="Unexpected response status"):   # python-can-remote: refused (403)
             can.Bus(interface="remote", channel=loopback.client_url(port, "wrong" + token)).shutdown()
         assert env[loopback.TOKEN_ENV] == token
     finally:
