@@ -115,7 +115,9 @@ def test_a_plausible_forged_state_just_before_the_genuine_slot_holds_the_ecu_the
     # sample mixed of both senders' frames can be implausible and restart that clock, so only the attack bounds the total
     held = ecu["held_cycles"]["conflict"]
     assert 1 <= held <= (0.6 + CONFLICT_CLEAR_S) / 0.035 + 1
-    assert ecu["fault_cause"].startswith("conflicting VEH_") and ecu["fault_cycles"] > 0
+    why = (ecu["fault_cause"], ecu["held_cycles"], ecu["samples"]["implausible"], ecu["samples"]["by_reason"],
+           ecu["rx"]["rejected"], ecu["mode_changes"][-8:])
+    assert (ecu["fault_cause"] or "").startswith("conflicting VEH_") and ecu["fault_cycles"] > 0, why
     assert ecu["mode_changes"][-1][1] == "ACTIVE" and ecu["final_mode"] == "ACTIVE"      # and back after the attack
     r = analyze(result["trace"], truth_path=result["truth"])
     assert r["integrity"] == "failed" and r["integrity_contained"] is False and r["kpis_trusted"] is False
