@@ -52,14 +52,16 @@ from ecu.runners import LockstepRunner, RealTimeRunner
 from ecu.worker import Injection, Outcome, SolverWorker
 
 SEND_DEADLINE_S = 0.010          # a new solution must be ready 10 ms after the tick, else fallback
-SEND_SLOT_S = 0.0018             # commands ready earlier leave at tick + 1.8 ms (a fixed output instant). It has to cover a
+SEND_SLOT_S = 0.0016             # commands ready earlier leave at tick + 1.6 ms (a fixed output instant). It has to cover a
                                  # speculation miss, the feedback at the tick. Timing-bench runs with the all-box QP: slot 1.8 /
                                  # 2.15 / 2.2 / 2.5 ms gave latency p99 2.11-2.16 / 2.32 / 2.47-2.52 / 2.68 ms, period p99 dev
                                  # 0.36-0.50 / - / 0.25-0.38 / 0.26 ms. The real-box QP (ecu/codegen_patch.py patch 7) took
                                  # 0.06 / 0.08 / 0.12 ms off the feedback's p50 / p90 / p99 (hil solver-bench replay, min of 5
                                  # per step, 657 steps of three scenarios, both libraries interleaved: 0.569 -> 0.508,
                                  # 0.807 -> 0.729, 1.057 -> 0.932 ms), so 1.8 ms now has about the margin ~1.9 ms had
-                                 # (not yet measured with hil timing-bench)
+                                 # (not yet measured with hil timing-bench). With mu0 30 (4 IPM iterations median), quiet,
+                                 # hil timing-bench --runs 5: slot 1.8 / 1.6 ms gave latency p99 median 2.088 / 1.884 ms
+                                 # (worst 2.13 / 2.12), period p99 dev 0.286 / 0.309 ms, 0 misses, 99 % speculation hits
 PREFETCH_LEAD_S = 0.0045         # the RTI preparation phase this long before the tick (0: off, both phases after it)
 SPECULATE_LEAD_S = 0.002         # the feedback phase ahead on the latest snapshot, kept if still the latest at the tick (0: off)
 RESPECULATE_STOP_S = 0.001       # ... and again on each newer snapshot until this long before the tick (then wait_next's spin)
