@@ -5,7 +5,7 @@ Bounds, for a loaded 2-core CI machine (the plant, the ECU, the recorder and the
 server share two cores with the test runner):
 - mean command period within 1 % of 35 ms: the schedule is absolute (t0 + k * 35 ms), so
   the mean over ~150 periods only moves with the first and last frame's jitter;
-- p99 |period - 35 ms| <= 10 ms: a command leaves at the send slot (tick + 1.8 ms) or, when
+- p99 |period - 35 ms| <= 10 ms: a command leaves at the send slot (tick + 1.6 ms) or, when
   the feedback is later, the moment it is done; on this 2-core VM a QP after 35 ms of other
   work has tails of several ms when other tenants are busy, and the loopback server's Python
   threads stamp the frames with their own jitter. Measured here before the RTI split and the
