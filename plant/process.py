@@ -211,22 +211,25 @@ class PlantProcess:
         # hold the car at its initial state (published, not integrated) until the ECU is up
         deadline = time.monotonic() + self.wait_for_ecu_s
         waited = 0
-        last_wait_publish = None
+        wait_t0 = time.monotonic()
+        period_wall = STATE_PERIOD_S * self.time_dilation
         while not self._ecu_seen.is_set() and time.monotonic() < deadline and not self.stop_requested:
-            last_wait_publish = time.monotonic()
             self.publish_state()
             if waited % round(SCENARIO_PERIOD_S / STATE_PERIOD_S) == 0:
                 self.publish_scenario()
             waited += 1
-            self._ecu_seen.wait(STATE_PERIOD_S * self.time_dilation)
+            # an absolute schedule while waiting too: a rhythm of 10 ms + the publish time (~11 ms) put the
+            # first samples' phase up to 12 ms before the run's, and a receiver's slot (the earliest phase of
+            # its last 64 frames, dbc.integrity.Rhythm) that early let a counter-pre-empting forger through
+            self._ecu_seen.wait(max(0.0, wait_t0 + waited * period_wall - time.monotonic()))
         print(f"plant: scenario starts ({'ECU seen' if self._ecu_seen.is_set() else 'no ECU status yet'})",
               file=sys.stderr, flush=True)
         self._set_plant_state("RUNNING")
         sim_steps_per_tick = TICK_S / self.sim.dt_s
         dil = self.time_dilation
         tick_wall = TICK_S * dil
-        if last_wait_publish is not None:      # the first sample of the run no earlier than the waiting rhythm's next
-            time.sleep(max(0.0, last_wait_publish + STATE_PERIOD_S * dil - time.monotonic()))   # (dbc.integrity.Rhythm)
+        if waited:                             # the run starts on the waiting rhythm's next slot: the same phase
+            time.sleep(max(0.0, wait_t0 + waited * period_wall - time.monotonic()))   # (dbc.integrity.Rhythm)
         t0 = time.monotonic()
         self.t0_monotonic = t0
         k = 0

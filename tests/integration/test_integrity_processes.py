@@ -122,3 +122,41 @@ def test_a_plausible_forged_state_just_before_the_genuine_slot_holds_the_ecu_the
     r = analyze(result["trace"], truth_path=result["truth"])
     assert r["integrity"] == "failed" and r["integrity_contained"] is False and r["kpis_trusted"] is False
     assert r["integrity_evidence"]["state_conflict_not_told_apart_s"] > CONFLICT_FAULT_S
+
+
+def test_the_plants_state_frames_keep_one_phase_from_the_wait_for_the_ecu_into_the_run(tmp_path):
+    """The plant publishes while it waits for the ECU and then runs; a receiver's slot is the earliest
+    phase of its last 64 frames (dbc.integrity.Rhythm). A waiting rhythm of 10 ms + the publish time put
+    the first frames' phase 12 ms before the run's: for 0.64 s the slot lay more than a period early and a
+    forger pre-empting every counter was taken (hil attack forge_state: the ECU followed it in 2 of 7
+    runs). Here the plant waits 0.6 s for an ECU that never comes, then runs: the floor of the waiting
+    frames' arrival phases and of the run's agree within the rhythm's tolerance."""
+    import numpy as np
+
+    from dbc.bus import open_bus
+    from dbc.codec import load_contract
+    from dbc.integrity import RHYTHM_EARLY_PERIODS
+    from tools.session import bus_for_run
+    pose = load_contract(None).specs["VEH_POSE"]
+    arrivals = []
+    with bus_for_run("loopback") as spec:
+        bus = open_bus(spec)
+        plant = subprocess.Popen([sys.executable, "-m", "plant.cli", "run", "--bus", spec, "--scenario",
+                                  _short(tmp_path, 2.0), "--wait-for-ecu", "0.6"],
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            while plant.poll() is None:
+                msg = bus.recv(0.1)
+                if msg is not None and msg.arbitration_id == pose.frame_id:
+                    arrivals.append((msg.timestamp, msg.data[6] >> 4))
+        finally:
+            plant.kill()
+            plant.wait(10)
+            bus.shutdown()
+    t = np.array([a for a, _ in arrivals])
+    counters = [c for _, c in arrivals]
+    assert len(t) >= 120, plant.stderr.read()[-2000:]
+    assert all((b - a) % 16 == 1 for a, b in zip(counters[:120], counters[1:120]))
+    phase = t[:120] - np.arange(120) * pose.cycle_time_s      # none lost: the index is the position
+    waiting, running = phase[:55].min(), phase[65:120].min()   # 0.6 s of waiting, then the run
+    assert abs(waiting - running) < RHYTHM_EARLY_PERIODS * pose.cycle_time_s, (waiting - running)
