@@ -242,11 +242,12 @@ class Receiver:
                 # a periodic sender could have reached in the gap (not one running ahead of it, as a replay
                 # or a forged stream does); after twice the window, any frame
                 delta = e2e.counter_delta(state.counter, counter)
-                if 0 < delta <= round(gap / period) + 1 or gap > 2 * COUNTER_WINDOW_PERIODS * period:
+                reachable = 0 < delta <= round(gap / period) + 1
+                if reachable or gap > 2 * COUNTER_WINDOW_PERIODS * period:
                     self.resyncs += 1
                     state.recent.clear()
                     state.newcomer = None
-                    if 0 < delta <= round(gap / period) + 1:
+                    if reachable:
                         # the counter the followed sender reached in the gap (< 16 periods: unambiguous): the
                         # stream's position goes on, and so does its rhythm. A receiver that stalled (the
                         # machine, not the sender) keeps the phase it knew instead of anchoring on its backlog

@@ -194,14 +194,14 @@ def _cpu_s() -> float:
 def run_spec(spec: dict, run_dir: str, plant_timeout_s: float = 300.0) -> dict:
     """The Dask task: one run (loopback bus, recorder, ECU, plant) on this host; returns its row."""
     from tools.analyze import analyze
-    from tools.session import free_port, run_session
+    from tools.session import PIDS_FILE, free_port, run_session
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     attempts = _attempt(run_dir)
     if attempts > 1:
         _reap(run_dir)
     else:
-        (run_dir / ".pids").unlink(missing_ok=True)      # a resumed campaign's earlier start of this run
+        (run_dir / PIDS_FILE).unlink(missing_ok=True)      # a resumed campaign's earlier start of this run
     t0, cpu0, forked_cpu_s = time.monotonic(), _cpu_s(), 0.0
     name = spec["scenario"]["name"]
     try:
