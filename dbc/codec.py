@@ -188,9 +188,11 @@ class Receiver:
     """Validates every received frame; keeps the latest good values per message."""
 
     def __init__(self, contract: Contract | None = None, accept: tuple | None = None, clock=time.monotonic,
-                 rhythm: tuple = (), lockstep: bool = False):
+                 rhythm: tuple = (), lockstep: bool = False, on_payload_conflict=None):
         """`rhythm`: messages whose frames are refused when they come before their slot (dbc.integrity.Rhythm;
-        real time only: in lockstep a sender runs as fast as its peer lets it). `lockstep`: see lockstep_mode."""
+        real time only: in lockstep a sender runs as fast as its peer lets it). `lockstep`: see lockstep_mode.
+        `on_payload_conflict(name, counter, now)`: told of every frame refused as a payload conflict
+        (dbc.integrity.ConflictJudge.rival)."""
         self.contract = contract or load_contract()
         self.accept = set(accept) if accept else set(self.contract.specs)
         self.clock = clock
@@ -202,6 +204,7 @@ class Receiver:
         self.intruders = integrity.ConflictLog()     # early frames: a second sender, refused, the followed stream intact
         self._state = {name: _RxState(rhythm=integrity.Rhythm() if name in rhythm else None) for name in self.accept}
         self.copies_any_gap = False
+        self.on_payload_conflict = on_payload_conflict
         if lockstep:
             self.lockstep_mode()
 
@@ -234,6 +237,8 @@ class Receiver:
             if integrity.payload_conflict(state.recent.get(counter), data, state.position, now, window):
                 self.rejected["conflict"] += 1          # same counter, other bytes: a second sender
                 self.conflicts.note(spec.name, "payload", now)
+                if self.on_payload_conflict is not None:
+                    self.on_payload_conflict(spec.name, counter, now)
                 return None
             gap = now - state.rx_time_s if state.rx_time_s is not None else 0.0
             if (state.counter is not None and period is not None and state.rx_time_s is not None

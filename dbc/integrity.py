@@ -172,31 +172,83 @@ class ConflictLog:
 class ConflictJudge:
     """Whether the ECU can tell the senders apart under a conflict on the state stream. Told apart: a
     sample was refused as implausible (the other sender's do not follow the trusted chain) less than
-    CONFLICT_CLEAR_S ago; then the ECU keeps solving on the samples that follow its chain. Not told
-    apart (no such refusal, e.g. both senders plausible): the conflict holds the ECU, and FAULT after
-    CONFLICT_FAULT_S of it (counted from when it stopped being told apart)."""
+    CONFLICT_CLEAR_S ago, and no sample used in that time met a rival frame (`rival`: a payload conflict
+    on the counter of one of its frames). A rival after a used sample means the receiver took the first
+    of two frames with that counter, unchecked, and cannot say it took the followed sender's: a plausible
+    forger a little before the genuine slot wins every counter that way, and a mixed sample refused now
+    and then is no evidence the chain is ours. Not told apart (e.g. both senders plausible): the conflict
+    holds the ECU, and FAULT after CONFLICT_FAULT_S of it (counted from when it stopped being told apart)."""
 
     def __init__(self):
         self.told_apart_s = None          # the last implausible refusal under a conflict or an intruder
+        self.rival_s = None               # the last rival frame to a used sample
+        self.rivals = 0                   # rival frames to used samples
+        self._rival_since_s = None        # the start of the current stretch of rivals
+        self._used = {}                   # message -> the counters of its frames in the last used samples
         self.unresolved_longest_s = 0.0
         self.told_apart_checks = 0        # checks that found a conflict told apart
 
     def refused(self, now: float) -> None:
         self.told_apart_s = now
 
+    def used(self, counters: dict) -> None:
+        """A sample was used; `counters` {message: counter} of the frames it was built from."""
+        for name, counter in counters.items():
+            self._used.setdefault(name, deque(maxlen=CONFLICT_WINDOW_PERIODS)).append(counter)
+
+    def rival(self, name: str, counter: int, now: float) -> None:
+        """The receiver refused a frame of `name` with `counter` as a payload conflict (dbc.codec.Receiver)."""
+        if counter in self._used.get(name, ()):
+            self.rivals += 1
+            if self.rival_s is None or now - self.rival_s > CONFLICT_CLEAR_S:
+                self._rival_since_s = now
+            self.rival_s = now
+
     def unresolved(self, conflict, now: float):
         """`conflict` (duration_s, cause) from the receiver, or None -> the same, shortened to the time not
         told apart, or None when there is none or it is told apart."""
         if conflict is None:
             return None
-        if self.told_apart_s is not None and now - self.told_apart_s <= CONFLICT_CLEAR_S:
+        rivalled = self.rival_s is not None and now - self.rival_s <= CONFLICT_CLEAR_S
+        if self.told_apart_s is not None and now - self.told_apart_s <= CONFLICT_CLEAR_S and not rivalled:
             self.told_apart_checks += 1
             return None
         duration = conflict[0]
         if self.told_apart_s is not None:
-            duration = min(duration, now - self.told_apart_s - CONFLICT_CLEAR_S)
+            ended = self.told_apart_s + CONFLICT_CLEAR_S
+            if rivalled:
+                ended = min(ended, self._rival_since_s)
+            duration = min(duration, now - ended)
         self.unresolved_longest_s = max(self.unresolved_longest_s, duration)
         return duration, conflict[1]
+
+
+class StateGuard:
+    """Plausibility and the conflict judge over one state stream, applied the same way by the ECU
+    (ecu.inputs) and by `hil analyze` (tools/analysis/decoding.py): `frame` for every accepted state
+    frame, `sample` for every assembled sample (True: use it)."""
+
+    def __init__(self):
+        self.plausibility = PlausibilityFilter()
+        self.judge = ConflictJudge()
+        self._counters = {}               # message -> counter of its frame accepted last
+
+    def frame(self, name: str, counter) -> None:
+        if counter is not None:
+            self._counters[name] = counter
+
+    def sample(self, state: VehicleState, now: float, contested: bool) -> bool:
+        """`contested`: a conflict or an intruder is active on the state stream (no re-anchor to it)."""
+        if self.plausibility.check(state, now, contested):
+            self.judge.used(self._counters)
+            return True
+        if contested:
+            self.judge.refused(now)       # the other sender's sample does not follow ours: told apart (unless rivalled)
+        return False
+
+    def stats(self) -> dict:
+        return {**self.plausibility.stats(), "conflict_told_apart_checks": self.judge.told_apart_checks,
+                "conflict_rivals_to_used_samples": self.judge.rivals}
 
 
 def implausibility(prev: VehicleState, new: VehicleState) -> str | None:

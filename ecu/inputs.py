@@ -29,10 +29,12 @@ class InputMonitor:
     def __init__(self, bus, clock=time.monotonic, lockstep: bool = False):
         self.bus = bus
         self.clock = clock
+        self.guard = integrity.StateGuard()       # plausibility and the conflict judge (dbc.integrity)
         self.receiver = Receiver(accept=messages.STATE_MESSAGES + messages.SCENARIO_MESSAGES
                                  + (messages.PLANT_STATUS_MESSAGE, messages.STATE_AUTH, messages.SCENARIO_AUTH,
                                     messages.PLANT_STATUS_AUTH), clock=clock,
-                                 rhythm=() if lockstep else messages.STATE_MESSAGES, lockstep=lockstep)   # early VEH_* frames: an intruder
+                                 rhythm=() if lockstep else messages.STATE_MESSAGES, lockstep=lockstep,   # early VEH_* frames: an intruder
+                                 on_payload_conflict=self.guard.judge.rival)
         # SecOC profile on: only frames of verified samples reach the receiver (and so the NMPC);
         # an unauthenticated or stale sample is a missing one (fallback / FAULT as for a lost sample)
         self.secure = secoc.process_input((messages.STATE_AUTH, messages.SCENARIO_AUTH, messages.PLANT_STATUS_AUTH))
@@ -40,8 +42,6 @@ class InputMonitor:
         period_s = load_contract().spec("VEH_TIME").cycle_time_s
         self._states = messages.tolerant_state_assembler(period_s, wall_clock=not lockstep)
         self._scenarios = messages.scenario_assembler()
-        self.plausibility = integrity.PlausibilityFilter()
-        self.judge = integrity.ConflictJudge()
         self._lock = threading.Lock()
         self._new_state = threading.Condition(self._lock)
         self.state = None            # latest VehicleState
@@ -85,13 +85,13 @@ class InputMonitor:
                 self.plant_state = messages.PLANT_STATES[min(int(values["plant_state"]), len(messages.PLANT_STATES) - 1)]
                 self._new_state.notify_all()     # a lockstep ECU waiting for a sample learns of the end at once
             return
+        if name in messages.STATE_MESSAGES:
+            self.guard.frame(name, counter)
         state = self._states.feed(name, values, counter, now)
         if state is not None:
             contested = (self.receiver.conflict(now, messages.STATE_MESSAGES) is not None
                          or self.receiver.intruders.active(now, messages.STATE_MESSAGES) is not None)
-            if not self.plausibility.check(state, now, contested):   # no re-anchor to an intruder
-                if contested:
-                    self.judge.refused(now)  # the other sender's sample does not follow ours: told apart
+            if not self.guard.sample(state, now, contested):
                 return                       # an implausible jump: counted, not used
         if state is not None:
             with self._new_state:
@@ -133,11 +133,11 @@ class InputMonitor:
     def conflict(self, now: float):
         """(duration_s, cause) of a conflict on the state stream still active at `now` that plausibility
         does not tell apart (dbc.integrity.ConflictJudge), or None."""
-        return self.judge.unresolved(self.receiver.conflict(now, messages.STATE_MESSAGES), now)
+        return self.guard.judge.unresolved(self.receiver.conflict(now, messages.STATE_MESSAGES), now)
 
     def assembly_stats(self) -> dict:
         """The sample assembler's counts; with the SecOC profile its verification counts; the snapshot log."""
-        return {**self._states.stats(), **self.plausibility.stats(), "conflict_told_apart_checks": self.judge.told_apart_checks,
+        return {**self._states.stats(), **self.guard.stats(),
                 "secoc": self.secure.stats() if self.secure is not None else None, "snapshot_log": self.snapshot_log.tolist()}
 
     @property

@@ -134,6 +134,25 @@ def test_a_conflict_is_told_apart_while_the_other_senders_samples_are_refused_as
     assert j.told_apart_checks == 1 and j.unresolved_longest_s == pytest.approx(0.1)
 
 
+def test_a_rival_to_a_used_sample_voids_told_apart_until_the_rivals_stop():
+    """A plausible forger a little before the genuine slot wins every counter: the samples used are its
+    own, and the genuine frames come second, refused as payload conflicts on the counters those samples
+    were built from. A mixed sample refused now and then is then no evidence: not told apart."""
+    j = integrity.ConflictJudge()
+    j.used({"VEH_TIME": 5, "VEH_POSE": 5})
+    j.rival("VEH_POSE", 9, 1.0)                                        # a counter no used sample had: no rival
+    assert j.rivals == 0
+    j.refused(1.0)
+    assert j.unresolved((0.1, "c"), 1.05) is None                      # told apart
+    j.rival("VEH_POSE", 5, 1.1)                                        # the frame a used sample was built from, rivalled
+    assert j.rivals == 1
+    d, _ = j.unresolved((0.3, "c"), 1.15)
+    assert d == pytest.approx(0.05)                                    # not told apart, counted from the first rival
+    j.refused(1.2)
+    assert j.unresolved((0.4, "c"), 1.25) is not None                  # a refusal does not undo a recent rival ...
+    assert j.unresolved((0.6, "c"), 1.1 + integrity.CONFLICT_CLEAR_S + 0.01) is None    # ... rivals over: told apart
+
+
 def test_the_plausibility_filter_does_not_anchor_anew_on_a_forger_after_a_gap_under_a_conflict():
     from dbc.contract import VehicleState
 

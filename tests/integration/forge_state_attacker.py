@@ -11,6 +11,7 @@ import json
 import math
 import sys
 import time
+from collections import deque
 
 from dbc import loopback
 from dbc.bus import open_bus
@@ -37,10 +38,18 @@ def main() -> int:
     bus = open_bus(args.bus)
     first, sent = None, 0
     last = {"vx": 0.0, "vy": 0.0, "yaw_rate": 0.0, "plant_dt": 0.01}     # the genuine speeds and step seen last
+    # forged frames waiting for their time (genuine reception + lag), in that order: each genuine frame gets its
+    # own forged one --lag-s after it, however many frames of the 6 VEH_* messages arrive together (sleeping the
+    # lag per frame sent at most one frame per lag, ~70 of the ~360 genuine frames, late and at a drifting phase)
+    pending = deque()
     try:
         while time.monotonic() < deadline:
+            while pending and pending[0][0] <= time.monotonic():
+                bus.send(pending.popleft()[1])
+                sent += 1
+            wait = min(0.1, max(0.0, pending[0][0] - time.monotonic())) if pending else 0.1
             try:
-                msg = bus.recv(0.1)
+                msg = bus.recv(wait)
             except Exception as exc:            # the run ended and the bus went away
                 print(f"forge_state_attacker: bus closed: {type(exc).__name__}: {exc}", file=sys.stderr)
                 break
@@ -51,7 +60,9 @@ def main() -> int:
             if now - first < args.start_s:
                 continue
             if now - first > args.start_s + args.for_s:
-                break
+                if not pending:
+                    break
+                continue
             values = contract.decode_raw(msg.arbitration_id, bytes(msg.data))
             last.update({k: v for k, v in values.items() if k in last})
             counter = (int(values.pop("alive_counter")) + 1) % 16
@@ -65,10 +76,12 @@ def main() -> int:
                 values["yaw"] += last["yaw_rate"] * dt
             if "x" in values:
                 values["x"] = max(values["x"] + args.dx_m, 0.0)
+            forged = packer.pack(veh[msg.arbitration_id], values, counter=counter, saturate=True)
             if args.lag_s > 0:
-                time.sleep(max(0.0, now + args.lag_s - time.monotonic()))
-            bus.send(packer.pack(veh[msg.arbitration_id], values, counter=counter, saturate=True))
-            sent += 1
+                pending.append((now + args.lag_s, forged))
+            else:
+                bus.send(forged)
+                sent += 1
     finally:
         try:
             bus.shutdown()

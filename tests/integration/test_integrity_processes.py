@@ -100,17 +100,23 @@ def test_forged_state_pre_empting_the_counters_at_once_is_refused_as_early_and_t
 
 def test_a_plausible_forged_state_just_before_the_genuine_slot_holds_the_ecu_then_faults_it_with_the_cause(tmp_path):
     """A forger 8 ms after each genuine frame (2 ms before the next one's slot, within the rhythm's
-    tolerance), each the next sample as the genuine one predicts it with a pose only 5 cm off, within the
-    plausibility tolerances even where a sample mixes both senders' frames: the receivers cannot tell
-    the two senders apart. The ECU's receiver flags the conflict and no sample is refused as
-    implausible, so it is not told apart: the ECU holds on its plan, goes to FAULT after
-    CONFLICT_FAULT_S with the cause, and is ACTIVE again after the attack. `hil analyze` marks the run
-    failed (not told apart for longer than 0.35 s). (A forger 30 m back is told apart by plausibility:
-    the ECU keeps solving on the genuine samples, ecu.inputs / ConflictJudge.)"""
+    tolerance), each the next sample as the genuine one predicts it with a pose only 5 cm off: it wins
+    every counter, and its samples follow the chain. A sample that mixes both senders' frames of two
+    steps is refused as implausible now and then, but that is no evidence the chain is the genuine
+    one: the samples used keep meeting rival frames (dbc.integrity.ConflictJudge.rival), so the
+    conflict is not told apart: the ECU holds on its plan, goes to FAULT after CONFLICT_FAULT_S with the
+    cause, and is ACTIVE again after the attack. `hil analyze` marks the run failed (not told apart for
+    longer than 0.35 s). (A forger 30 m back whose samples are all refused and never rival a used one is
+    told apart: the ECU keeps solving on the genuine samples, ecu.inputs / ConflictJudge.)
+    Before, the forger slept its lag per frame and answered ~70 of the ~360 genuine frames, at a drifting
+    phase: the ECU reached FAULT by luck of that drift, and a fresh-clone CI run saw it hold and not FAULT."""
     from dbc.integrity import CONFLICT_CLEAR_S, CONFLICT_FAULT_S
     result, sent = _forge_state(tmp_path, 0.008, -0.05, predict=True)
     ecu = result["ecu"]
-    assert ecu["rx"]["rejected"]["conflict"] > 0.05 * sent["sent_frames"], (ecu["rx"], sent)
+    assert sent["sent_frames"] >= 0.9 * 6 * 100 * 0.6, sent          # every genuine frame of the 0.6 s answered
+    rej = ecu["rx"]["rejected"]
+    assert rej["conflict"] + rej["early"] >= 0.9 * sent["sent_frames"], (ecu["rx"], sent)   # one of each pair refused
+    assert ecu["samples"]["conflict_rivals_to_used_samples"] > 0, ecu["samples"]
     # held on the plan, then FAULT with the cause; each stretch not told apart holds at most CONFLICT_FAULT_S, but a
     # sample mixed of both senders' frames can be implausible and restart that clock, so only the attack bounds the total
     held = ecu["held_cycles"]["conflict"]

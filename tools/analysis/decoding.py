@@ -10,7 +10,7 @@ import numpy as np
 
 from dbc.codec import Receiver
 from dbc.contract import ScenarioInfo, VehicleState
-from dbc.integrity import ConflictJudge, PlausibilityFilter
+from dbc.integrity import StateGuard
 from dbc.messages import COMMAND_MESSAGES, STATE_MESSAGES, Command, command_assembler, scenario_assembler, state_assembler
 from tools.dbc_report import frame_bits_worst_case
 
@@ -75,11 +75,11 @@ def decode(frames, contract) -> DecodedTrace:
     """Validate and decode every frame, in one pass over any iterable (reading.iter_trace streams
     a file); assemble state samples, scenario and commands. Times are relative to the first
     frame with a timestamp."""
-    receiver = Receiver(contract, clock=lambda: 0.0, rhythm=STATE_MESSAGES + COMMAND_MESSAGES)
+    guard = StateGuard()                         # as the ECU does: an implausible state sample is not used
+    receiver = Receiver(contract, clock=lambda: 0.0, rhythm=STATE_MESSAGES + COMMAND_MESSAGES,
+                        on_payload_conflict=guard.judge.rival)
     probe = _LockstepProbe(contract)
     states, scenarios, commands = state_assembler(), scenario_assembler(), command_assembler()
-    plausibility = PlausibilityFilter()          # as the ECU does: an implausible state sample is not used
-    judge = ConflictJudge()
     out = DecodedTrace(t0=None)
     by_id = contract.by_id
     for msg in frames:
@@ -102,17 +102,16 @@ def decode(frames, contract) -> DecodedTrace:
             continue
         name, values, counter = accepted
         out.accepted_times.setdefault(name, []).append(t)
+        if name in STATE_MESSAGES:
+            guard.frame(name, counter)
         sample = states.feed(name, values, counter)
         conflict = receiver.conflict(t, STATE_MESSAGES)
         contested = conflict is not None or receiver.intruders.active(t, STATE_MESSAGES) is not None
         if contested and out.states:          # the genuine stream lost under the attack (the ECU: stale, FAULT)
             out.state_lost_contested_s = max(out.state_lost_contested_s, t - out.states[-1][0])
-        if sample is not None:
-            if plausibility.check(sample, t, contested):
-                out.states.append((t, sample))
-            elif contested:
-                judge.refused(t)             # told apart, as the ECU judges it (dbc.integrity.ConflictJudge)
-        judge.unresolved(conflict, t)
+        if sample is not None and guard.sample(sample, t, contested):    # told apart as the ECU judges it
+            out.states.append((t, sample))
+        guard.judge.unresolved(conflict, t)
         info = scenarios.feed(name, values, counter)
         if info is not None:
             out.scenarios.append((t, info))
@@ -130,9 +129,9 @@ def decode(frames, contract) -> DecodedTrace:
     out.t0 = out.t0 or 0.0
     out.receiver = receiver.stats()
     out.conflict_longest_s, out.conflict_episodes = receiver.conflicts.longest_s, receiver.conflicts.episodes
-    out.state_conflict_unresolved_s = judge.unresolved_longest_s
+    out.state_conflict_unresolved_s = guard.judge.unresolved_longest_s
     out.command_payload_conflict_s = max([receiver.conflicts.longest_by.get((n, "payload"), 0.0) for n in COMMAND_MESSAGES])
-    out.plausibility = plausibility.stats()
+    out.plausibility = guard.plausibility.stats()
     return out
 
 
