@@ -48,7 +48,11 @@ def _connect(spec: str, config: dict) -> can.BusABC:
     if remote:
         socket.setdefaulttimeout(HANDSHAKE_TIMEOUT_S)
     try:
-        bus = can.Bus(**config)
+        if remote:             # python-can-remote's client, its reads buffered and its cycles' frames in one write
+            from dbc.wsframes import LoopbackClientBus
+            bus = LoopbackClientBus(**{k: v for k, v in config.items() if k != "interface"})
+        else:
+            bus = can.Bus(**config)
     except Exception as exc:  # python-can backends raise assorted errors
         text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         if remote:
@@ -170,6 +174,17 @@ class ResilientBus(can.BusABC):
             self._fail(exc)
             raise can.CanOperationError(f"bus {self.spec} failed ({_cause(exc)})") from None
 
+    def send_burst(self, msgs) -> None:
+        """Frames in order, in one write where the bus offers it (dbc.wsframes: the loopback bus)."""
+        inner = self._inner
+        if inner is None:
+            raise can.CanOperationError(f"bus {self.spec} is down ({self.cause})")
+        try:
+            send_frames(inner, msgs, strict=True)
+        except Exception as exc:
+            self._fail(exc)
+            raise can.CanOperationError(f"bus {self.spec} failed ({_cause(exc)})") from None
+
     def status(self) -> dict:
         return {"spec": self.spec, "failures": [{"t_monotonic": round(t, 4), "cause": c} for t, c in self.failures],
                 "reconnects": self.reconnects, "down": self.down, "gave_up": self.gave_up}
@@ -179,6 +194,31 @@ class ResilientBus(can.BusABC):
         if inner is not None:
             _close(inner)
         super().shutdown()
+
+
+def send_frames(bus, frames, strict: bool = False) -> int:
+    """Send `frames` in order: as one burst where the bus offers it (the loopback bus: one write, so
+    the frames of a cycle wake each receiver once), else one by one. Returns how many were not sent
+    (strict: raises the first error instead)."""
+    frames = list(frames)
+    burst = getattr(bus, "send_burst", None)
+    if burst is not None and len(frames) > 1:
+        try:
+            burst(frames)
+            return 0
+        except Exception:
+            if strict:
+                raise
+            return len(frames)
+    failed = 0
+    for frame in frames:
+        try:
+            bus.send(frame)
+        except Exception:
+            if strict:
+                raise
+            failed += 1
+    return failed
 
 
 def _close(bus) -> None:

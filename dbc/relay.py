@@ -20,7 +20,9 @@ import time
 from collections import deque
 
 from can_remote.protocol import BINARY_MESSAGE_TYPE, BINARY_MSG_STRUCT, IS_EXTENDED_ID, IS_REMOTE_FRAME
-from can_remote.websocket import BINARY, TEXT, WebSocket, WebsocketClosed, get_accept_key
+from can_remote.websocket import BINARY, TEXT, WebsocketClosed, get_accept_key
+
+from dbc.wsframes import BufferedWebSocket
 
 BINARY_PROTOCOL, JSON_PROTOCOL = "can.binary+json.v1", "can.json.v1"
 _STAMP = struct.Struct(">d")         # the frame's timestamp, right after its type byte
@@ -61,7 +63,7 @@ def _binary_message(payload: dict) -> bytearray:
 class RelayClient:
     """One client on the shared bus: its socket, the lock that orders writes to it, a backlog."""
 
-    def __init__(self, websocket: WebSocket, binary: bool):
+    def __init__(self, websocket: BufferedWebSocket, binary: bool):
         self.ws = websocket
         self.sock = websocket.socket
         self.binary = binary
@@ -124,18 +126,20 @@ class RelayBus:
         with self._lock:
             self.clients = [c for c in self.clients if c is not client]
 
-    def fan_out(self, sender: RelayClient, binary: bytearray) -> None:
-        """Stamp the frame with the bus time and hand it to every other client."""
-        _STAMP.pack_into(binary, 1, time.time())
+    def fan_out(self, sender: RelayClient, frames: list) -> None:
+        """Stamp each frame (a binary message) with the bus time and hand them, in one write per
+        receiver, to every other client."""
+        for binary in frames:
+            _STAMP.pack_into(binary, 1, time.time())
         framed = json_framed = None
         for client in self.clients:
             if client is sender:
                 continue
             if client.binary:
-                framed = framed or ws_frame(BINARY, bytes(binary))
+                framed = framed or b"".join(ws_frame(BINARY, bytes(b)) for b in frames)
                 client.deliver(framed)
             else:
-                json_framed = json_framed or ws_frame(TEXT, _json_message(binary).encode())
+                json_framed = json_framed or b"".join(ws_frame(TEXT, _json_message(b).encode()) for b in frames)
                 client.deliver(json_framed)
 
 
@@ -150,7 +154,7 @@ def serve_client(handler, bus: RelayBus) -> None:
     handler.send_header("Sec-WebSocket-Accept", get_accept_key(handler.headers["Sec-WebSocket-Key"]))
     handler.send_header("Sec-WebSocket-Protocol", protocol)
     handler.end_headers()
-    ws = WebSocket(None, protocol, sock=handler.request)
+    ws = BufferedWebSocket(None, protocol, sock=handler.request)
     client = RelayClient(ws, protocol == BINARY_PROTOCOL)
     try:
         request = json.loads(ws.read())
@@ -172,15 +176,23 @@ def serve_client(handler, bus: RelayBus) -> None:
             pass
 
 
-def _relay(ws: WebSocket, client: RelayClient, bus: RelayBus) -> None:
+def _relay(ws: BufferedWebSocket, client: RelayClient, bus: RelayBus) -> None:
+    """The frames of one read (a sender's burst: dbc.wsframes) go out together, one write per receiver."""
+    batch = []
     while True:
         data = ws.read()                           # raises WebsocketClosed when the client closes
         if isinstance(data, bytearray):
             if len(data) >= _HEADER_LEN and data[0] == BINARY_MESSAGE_TYPE:
-                bus.fan_out(client, data)
+                batch.append(data)
+            if batch and not ws.frame_ready():     # the burst is read: out with it
+                bus.fan_out(client, batch)
+                batch = []
             continue
+        if batch:
+            bus.fan_out(client, batch)
+            batch = []
         event = json.loads(data)
         if isinstance(event, dict) and event.get("type") == "message" and isinstance(event.get("payload"), dict):
-            bus.fan_out(client, _binary_message(event["payload"]))
+            bus.fan_out(client, [_binary_message(event["payload"])])
         elif isinstance(event, dict) and event.get("type") in ("periodic_start", "periodic_stop"):
             ws.send(json.dumps({"type": "error", "payload": "periodic sends are not offered by this bus; send each frame"}))

@@ -15,6 +15,7 @@ bus write happen outside it (docs/timing.md §2).
 import threading
 import time
 
+from dbc.bus import send_frames
 from ecu.scheduler import sleep_until
 
 
@@ -30,11 +31,7 @@ class FrameWriter:
     def write(self, frames) -> float:
         """Hand the frames to the bus now; returns the monotonic time they were handed over."""
         with self._lock:
-            for frame in frames:
-                try:
-                    self.bus.send(frame)
-                except Exception:
-                    self.errors += 1
+            self.errors += send_frames(self.bus, frames)
         return time.monotonic()
 
     def write_at(self, frames, at_s: float | None) -> float:

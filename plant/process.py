@@ -19,6 +19,7 @@ import time
 from collections import deque
 
 from dbc import messages, secoc
+from dbc.bus import send_frames
 from dbc.codec import Packer, Receiver
 from dbc.limits import ECU_CYCLE_S
 from dbc.process import FixedLog, emit_summary, stop_on_signals
@@ -119,12 +120,10 @@ class PlantProcess:
                 self._inbox_ready.notify()
 
     def _send(self, frames):
-        for frame in frames:
-            try:
-                self.bus.send(frame)
-                self.frames_sent += 1
-            except Exception:
-                self.send_errors += 1
+        frames = list(frames)
+        failed = send_frames(self.bus, frames)       # one write on the loopback bus (dbc.wsframes)
+        self.frames_sent += len(frames) - failed
+        self.send_errors += failed
 
     def _silent(self) -> bool:
         return self.silence is not None and self.silence[0] <= self.sim.time_s < self.silence[1]
