@@ -3,9 +3,10 @@ one-step masking and bursts.
 
 python-can-remote reads each WebSocket frame with three or four recv calls (the 2 header bytes, the
 mask, the payload), unmasks the payload byte by byte in Python, draws the mask a byte at a time,
-and writes every frame with its own sendall. A lockstep run moves ~3,200 frames through each
-client and the server (docs/timing.md §5), so those per-frame costs are a good part of the bus's
-CPU. Here, with the wire format unchanged (any python-can-remote peer still reads it):
+and writes every frame with its own sendall. A lockstep campaign run moves ~3,200 frames through the
+server and ~1,600 out of each of the ECU and the plant (docs/can-contract.md §5, the loopback bus),
+so those per-frame costs were a good part of a run's CPU (tools/run_cpu_bench.py). Here, with the
+wire format unchanged (any python-can-remote peer still reads it):
 
 - reads: one recv takes what the socket holds (up to READ_CHUNK) into a buffer and frames are cut
   from it; `wait` is true at once while the buffer holds bytes (select cannot see them);

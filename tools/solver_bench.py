@@ -14,6 +14,10 @@
      solve     prep + feedback
    and its step is compared with the recorded one (max |dw - dw_recorded|): a faster solver
    must give the same solutions.
+3. With --primed, a third regime: 35 ms apart, and right before each timed solve an untimed one
+   of the same step. It splits the cold penalty: what remains with the solver's code and data
+   just used (the machine's own wake-up after the sleep) against what priming takes away (the
+   caches). A diagnostic only: the ECU does not solve twice.
 
 Only the C calls are timed (time.perf_counter around each foreign call, as the ECU does).
 On a shared machine a solve the scheduler interrupts takes a time slice of someone else's
@@ -76,12 +80,27 @@ def involuntary_switches() -> int:
     return resource.getrusage(resource.RUSAGE_THREAD).ru_nivcsw
 
 
-def solve_step(ctrl, i: int, step: Step, gap_s: float) -> tuple[dict, int, float]:
-    """One recorded step again: (phase times [ms] and preempted 0/1, QP iterations, max |dw - recorded|)."""
+def _solve(c, nx: int, step: Step) -> None:
+    """The calls of one step, untimed (priming)."""
+    c.meas[:] = step.meas
+    c.online()
+    c.w0[:] = step.w0
+    c.prep()
+    c.online_tick()
+    np.subtract(c.x0, c.w0[:nx], out=c.dlbx[:nx])
+    c.dubx[:nx] = c.dlbx[:nx]
+    c.qp()
+
+
+def solve_step(ctrl, i: int, step: Step, gap_s: float, primed: bool = False) -> tuple[dict, int, float]:
+    """One recorded step again: (phase times [ms] and preempted 0/1, QP iterations, max |dw - recorded|).
+    `primed`: an untimed solve of the same step first (module docstring, 3)."""
     c, nx = ctrl._c, ctrl.layout.nx
     perf = time.perf_counter
     if gap_s > 0:
         time.sleep(gap_s)
+    if primed:
+        _solve(c, nx, step)
     c.meas[:] = step.meas
     if c.online():                  # the preparation's x_0 and p from the snapshot (not timed:
         raise RuntimeError(f"step {i}: online() failed")   # the ECU does it before the prep)
@@ -106,7 +125,8 @@ def solve_step(ctrl, i: int, step: Step, gap_s: float) -> tuple[dict, int, float
     return times, int(c._stats[1]), diff
 
 
-def replay(ctrl, steps: list[Step], gap_s: float, other=None, progress: bool = False, desc: str = "replay") -> dict:
+def replay(ctrl, steps: list[Step], gap_s: float, other=None, progress: bool = False, desc: str = "replay",
+           primed: bool = False) -> dict:
     """Solve every recorded step again; per-phase times [ms], QP iterations, solution error.
     `other(i, gap_s)`, if given, is another solver's step i, run interleaved with ours (the
     order alternating step by step), so that both meet the same load."""
@@ -118,7 +138,7 @@ def replay(ctrl, steps: list[Step], gap_s: float, other=None, progress: bool = F
     for i, step in enumerate(tqdm(steps, desc=desc, unit="solve", file=sys.stderr, disable=not progress, leave=False)):
         if other is not None and i % 2 == 0:
             other(i, gap_s)
-        t, qp_iterations[i], diff = solve_step(ctrl, i, step, gap_s)
+        t, qp_iterations[i], diff = solve_step(ctrl, i, step, gap_s, primed) if primed else solve_step(ctrl, i, step, gap_s)
         if other is not None and i % 2 == 1:
             other(i, gap_s)
         for phase in PHASES:
@@ -153,7 +173,8 @@ def load(path, ctrl) -> list[Step]:
 
 
 def bench(controller_name: str = "planar", scenario: str = "nominal", controller=None, progress: bool = True,
-          reference=None, save_to=None, max_steps: int | None = None, against: str | None = None) -> tuple[dict, dict]:
+          reference=None, save_to=None, max_steps: int | None = None, against: str | None = None,
+          primed: bool = False) -> tuple[dict, dict]:
     """Record once (or load `reference`), replay in both regimes; the figures as a flat dict
     (see module docstring) and the per-solve times per regime. against="acados": the same
     OCP built with acados (tools/acados_bench.py) replayed interleaved, with the ratios."""
@@ -185,6 +206,12 @@ def bench(controller_name: str = "planar", scenario: str = "nominal", controller
             out[f"{regime}_preempted_solves"] = int(r["preempted"].sum())
             if rival is not None:
                 series[f"acados {regime}"] = rival.take(out, regime)
+        if primed:
+            r = replay(ctrl, steps, REGIMES["cold"], progress=progress, desc="primed (35 ms apart, solved twice)", primed=True)
+            series["primed"] = r["times_ms"]
+            summarise(out, "primed_", r["times_ms"])
+            out["max_solution_diff"] = max(out["max_solution_diff"], r["max_solution_diff"])
+            out["primed_preempted_solves"] = int(r["preempted"].sum())
     finally:
         if rival is not None:
             rival.close()
@@ -204,13 +231,15 @@ def format_table(r: dict) -> str:
     for who, prefix in (("project", ""), ("acados", "acados_")):
         if f"{prefix}warm_solve_ms_p50" not in r:
             continue
-        for regime in REGIMES:
+        for regime in [*REGIMES, "primed"]:
+            if f"{prefix}{regime}_solve_ms_p50" not in r:
+                continue
             for phase in PHASES:
                 lines.append(f"{who:<8}{regime:<8}{phase:<10}" + "".join(f"{r[f'{prefix}{regime}_{phase}_ms_{s}']:>9.3f}"
                                                                        for s in ("p50", "p99", "max")))
     lines.append("solves preempted (an involuntary context switch inside the timed calls): " + ", ".join(
         f"{who}{regime} {r[f'{prefix}{regime}_preempted_solves']}" for who, prefix in (("", ""), ("acados ", "acados_"))
-        for regime in REGIMES if f"{prefix}{regime}_preempted_solves" in r))
+        for regime in [*REGIMES, "primed"] if f"{prefix}{regime}_preempted_solves" in r))
     if "ratio_warm_p50" in r:
         lines.append("project / acados, whole solve: " + ", ".join(
             f"{regime} p50 {r[f'ratio_{regime}_p50']:.2f} p99 {r[f'ratio_{regime}_p99']:.2f}" for regime in REGIMES))
@@ -225,7 +254,7 @@ def main(args) -> int:
     from tools.acados_bench import RivalError
     try:
         r, series = bench(args.controller, args.scenario, reference=args.reference, save_to=args.save,
-                          against=getattr(args, "against", None))
+                          against=getattr(args, "against", None), primed=getattr(args, "primed", False))
     except (ScenarioError, ValueError, OSError) as exc:
         print(f"hil solver-bench: {exc}", file=sys.stderr)
         return 2

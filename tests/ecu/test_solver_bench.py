@@ -26,6 +26,24 @@ def test_replay_reproduces_the_recorded_steps_in_both_regimes(recorded):
         assert np.allclose(t["solve"], t["prep"] + t["feedback"])
 
 
+def test_a_primed_replay_solves_each_step_twice_and_still_gives_the_recorded_steps(recorded):
+    """--primed: an untimed solve of the same step before the timed one; the timed one's result is checked."""
+    ctrl, steps = recorded
+    calls = {"n": 0}
+    qp = ctrl._c.qp
+
+    def counting_qp():
+        calls["n"] += 1
+        return qp()
+
+    ctrl._c.qp = counting_qp
+    try:
+        r = solver_bench.replay(ctrl, steps[:10], 0.001, primed=True)
+    finally:
+        ctrl._c.qp = qp
+    assert calls["n"] == 20 and r["max_solution_diff"] < 1e-9
+
+
 def test_a_solve_the_scheduler_interrupts_is_counted_as_preempted(recorded):
     """Another runnable thread on this CPU while a solve runs: the solve must count as preempted."""
     import os
