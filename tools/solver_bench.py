@@ -138,7 +138,7 @@ def replay(ctrl, steps: list[Step], gap_s: float, other=None, progress: bool = F
     for i, step in enumerate(tqdm(steps, desc=desc, unit="solve", file=sys.stderr, disable=not progress, leave=False)):
         if other is not None and i % 2 == 0:
             other(i, gap_s)
-        t, qp_iterations[i], diff = solve_step(ctrl, i, step, gap_s, primed) if primed else solve_step(ctrl, i, step, gap_s)
+        t, qp_iterations[i], diff = solve_step(ctrl, i, step, gap_s, primed)
         if other is not None and i % 2 == 1:
             other(i, gap_s)
         for phase in PHASES:

@@ -107,9 +107,9 @@ def test_a_rival_runs_interleaved_step_by_step_in_alternating_order(recorded):
     order = []
     real_solve_step = solver_bench.solve_step
 
-    def ours(ctrl_, i, step, gap_s):
+    def ours(ctrl_, i, step, gap_s, primed=False):
         order.append(("ours", i))
-        return real_solve_step(ctrl_, i, step, gap_s)
+        return real_solve_step(ctrl_, i, step, gap_s, primed)
 
     solver_bench.solve_step, saved = ours, solver_bench.solve_step
     try:
