@@ -26,6 +26,15 @@ RT_PRIORITY_PLANT = 45
 # above the plant and the bus server (a solve must not wait for them)
 SOLVER_PRIORITY_BELOW = 1
 RX_PRIORITY_BELOW = 2
+# a LocalCluster campaign worker, its threads and the run processes it forks (tools/engine.py): the
+# lowest SCHED_FIFO priority, under every real-time one above. A lockstep run is a chain (plant -> bus
+# -> ECU -> bus -> plant, then the worker's session thread and analysis) whose parts hand each step on
+# and block; under SCHED_OTHER a woken one waits for the running task's time slice (EEVDF), and with
+# two runs on two cores that wait came at every hop. Equal FIFO priorities never preempt each other,
+# and each part blocks within milliseconds. `hil campaign --set all`, two workers: 74.5-78.3 s at
+# SCHED_OTHER, 75.9 s with only the run processes at FIFO 1 (the worker's own thread waited), 58.7 s
+# with the whole worker at FIFO 1.
+RT_PRIORITY_CAMPAIGN_RUN = 1
 SWITCH_INTERVAL_S = 0.0005   # GIL hand-over bound: the scheduler thread gets the GIL within 0.5 ms
 
 

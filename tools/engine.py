@@ -27,14 +27,16 @@ from tqdm import tqdm
 
 ALLOWED_FAILURES = 1           # a run whose worker dies is started once more, then reported failed
 CONNECT_TIMEOUT_S = 30
+FIFO_OFF_ENV = "HIL_RUN_FIFO"    # =0: the LocalCluster workers stay under SCHED_OTHER (to compare)
 
 
 class SolverPlugin(WorkerPlugin):
     """Builds (or finds in the cache) the campaign's solvers on each worker as it joins; on
     teardown stops what the worker's runs still have running (a cancelled campaign)."""
 
-    def __init__(self, controllers):
+    def __init__(self, controllers, fifo: bool = False):
         self.controllers = tuple(controllers)
+        self.fifo = fifo                 # the LocalCluster's workers: SCHED_FIFO (dbc.realtime.RT_PRIORITY_CAMPAIGN_RUN)
         self.name = "hil-solvers-" + "-".join(self.controllers)
         self.note = ""
 
@@ -47,6 +49,8 @@ class SolverPlugin(WorkerPlugin):
         from tools import zygote
         self.note = (f"worker {worker.address}: built {', '.join(built)} in {time.monotonic() - t0:.0f} s" if built
                      else f"worker {worker.address}: solvers {', '.join(self.controllers)} from the build cache")
+        if self.fifo:                    # before the zygote starts: it and the runs it forks inherit the policy
+            self.note += "; " + worker_priority()
         self.note += "; " + zygote.install()
         worker.hil_solver_note = self.note
 
@@ -61,6 +65,15 @@ class SolverPlugin(WorkerPlugin):
                     child.terminate()
             except psutil.Error:
                 pass
+
+
+def worker_priority() -> str:
+    """This worker's threads (and what it starts from now on) at SCHED_FIFO RT_PRIORITY_CAMPAIGN_RUN where
+    permitted (dbc/realtime.py says why); HIL_RUN_FIFO=0 leaves them under SCHED_OTHER. Returns a note."""
+    from dbc.realtime import RT_PRIORITY_CAMPAIGN_RUN, set_fifo
+    if os.environ.get(FIFO_OFF_ENV) == "0":
+        return f"SCHED_OTHER ({FIFO_OFF_ENV}=0)"
+    return set_fifo(RT_PRIORITY_CAMPAIGN_RUN)
 
 
 def _note(dask_worker):
@@ -90,7 +103,7 @@ class Engine:
                                             dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR)
             self.client = Client(self.cluster)
         if self.controllers:
-            self.client.register_plugin(SolverPlugin(self.controllers))
+            self.client.register_plugin(SolverPlugin(self.controllers, fifo=self.cluster is not None))
             for note in self.client.run(_note).values():
                 if note:
                     print(note, file=sys.stderr)
