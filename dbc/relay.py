@@ -22,23 +22,11 @@ from collections import deque
 from can_remote.protocol import BINARY_MESSAGE_TYPE, BINARY_MSG_STRUCT, IS_EXTENDED_ID, IS_REMOTE_FRAME
 from can_remote.websocket import BINARY, TEXT, WebsocketClosed, get_accept_key
 
-from dbc.wsframes import BufferedWebSocket
+from dbc.wsframes import BufferedWebSocket, frame_bytes
 
 BINARY_PROTOCOL, JSON_PROTOCOL = "can.binary+json.v1", "can.json.v1"
 _STAMP = struct.Struct(">d")         # the frame's timestamp, right after its type byte
 _HEADER_LEN = 1 + BINARY_MSG_STRUCT.size
-
-
-def ws_frame(opcode: int, payload: bytes) -> bytes:
-    """One unmasked (server-to-client) WebSocket frame."""
-    n = len(payload)
-    if n <= 125:
-        head = bytes((0x80 | opcode, n))
-    elif n <= 0xFFFF:
-        head = bytes((0x80 | opcode, 126)) + struct.pack(">H", n)
-    else:
-        head = bytes((0x80 | opcode, 127)) + struct.pack(">Q", n)
-    return head + payload
 
 
 def _json_message(binary: bytes) -> str:
@@ -136,10 +124,10 @@ class RelayBus:
             if client is sender:
                 continue
             if client.binary:
-                framed = framed or b"".join(ws_frame(BINARY, bytes(b)) for b in frames)
+                framed = framed or b"".join(frame_bytes(BINARY, b, mask=False) for b in frames)
                 client.deliver(framed)
             else:
-                json_framed = json_framed or b"".join(ws_frame(TEXT, _json_message(b).encode()) for b in frames)
+                json_framed = json_framed or b"".join(frame_bytes(TEXT, _json_message(b).encode(), mask=False) for b in frames)
                 client.deliver(json_framed)
 
 

@@ -10,7 +10,7 @@ import pytest
 from can_remote.client import RemoteClientProtocol
 from can_remote.websocket import WebSocket
 
-from dbc import bus, loopback, relay
+from dbc import bus, loopback, relay, wsframes
 from dbc.busenv import start_loopback_server, stop_server
 from tools.session import free_port
 
@@ -75,7 +75,7 @@ def test_a_client_that_stops_reading_holds_nobody_up():
     class _Ws:
         socket = here
     client = relay.RelayClient(_Ws(), binary=True)
-    frames = [relay.ws_frame(2, i.to_bytes(4, "big")) for i in range(20_000)]
+    frames = [wsframes.frame_bytes(2, i.to_bytes(4, "big"), mask=False) for i in range(20_000)]
     t0 = time.monotonic()
     for f in frames:
         client.deliver(f)
