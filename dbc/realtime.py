@@ -31,9 +31,9 @@ RX_PRIORITY_BELOW = 2
 # -> ECU -> bus -> plant, then the worker's session thread and analysis) whose parts hand each step on
 # and block; under SCHED_OTHER a woken one waits for the running task's time slice (EEVDF), and with
 # two runs on two cores that wait came at every hop. Equal FIFO priorities never preempt each other,
-# and each part blocks within milliseconds. `hil campaign --set all`, two workers: 74.5-78.3 s at
-# SCHED_OTHER, 75.9 s with only the run processes at FIFO 1 (the worker's own thread waited), 58.7 s
-# with the whole worker at FIFO 1.
+# and each part blocks within milliseconds. The whole worker, not only the run processes: its own
+# thread (session, analysis) is on the chain too, and left under SCHED_OTHER it waited instead.
+# `hil campaign --set all`, two workers: 74.5-78.3 s at SCHED_OTHER, 51.4-63.0 s at FIFO 1.
 RT_PRIORITY_CAMPAIGN_RUN = 1
 SWITCH_INTERVAL_S = 0.0005   # GIL hand-over bound: the scheduler thread gets the GIL within 0.5 ms
 
