@@ -45,6 +45,10 @@ from dbc.limits import ROAD_WHEEL_RATE_MAX_RADPS
 CONFLICT_WINDOW_PERIODS = 8      # a counter value seen again within half its 16-value cycle: a second sender
 CONFLICT_CLEAR_S = 0.2           # a conflict is over when none was seen for this long
 CONFLICT_FAULT_S = 0.35          # the ECU holds on its plan this long (10 cycles) under a conflict, then FAULT
+SUSTAINED_GAP_PERIODS = 2        # payload conflicts on a command stream at most this many of its periods apart are one
+                                 # sustained stretch (`hil analyze`'s command_payload_conflict_s): a forger that steers
+                                 # wins counter after counter, while random payloads that pass the CRC by chance (1 in
+                                 # 256; a 2 kHz flood) meet a genuine counter a few times a second, not every cycle
 
 RHYTHM_WINDOW_FRAMES = 64       # the slot is the earliest phase of this many accepted frames (0.64 s of VEH_*, 2.24 s of commands):
                                 # it moves later only when all of them were late
@@ -82,6 +86,17 @@ def payload_conflict(previous, data: bytes, position: int, now: float, window_s:
     counter steps (a lockstep run goes through 16 values faster than 16 periods) and in time."""
     return (previous is not None and position - previous[1] < CONFLICT_WINDOW_PERIODS and now - previous[2] <= window_s
             and bytes(previous[0]) != bytes(data))
+
+
+def sustained_s(times, max_gap_s: float) -> float:
+    """The longest stretch of the sorted event `times` whose consecutive gaps are all at most max_gap_s."""
+    longest, start, last = 0.0, None, None
+    for t in times:
+        if last is None or t - last > max_gap_s:
+            start = t
+        last = t
+        longest = max(longest, t - start)
+    return longest
 
 
 class Rhythm:
@@ -133,17 +148,9 @@ class ConflictLog:
         self.episodes = 0                 # conflict episodes begun (any message)
         self.longest_s = 0.0              # the longest episode seen
         self._episode = {}                # message -> [first, last] time of the current episode
-        self.longest_by = {}              # (message, kind) -> the longest episode of that kind alone
-        self._kind_episode = {}
 
     def note(self, name: str, kind: str, now: float) -> None:
         self.counts[(name, kind)] += 1
-        kep = self._kind_episode.get((name, kind))
-        if kep is None or now - kep[1] > self.clear_s:
-            self._kind_episode[(name, kind)] = [now, now]
-        else:
-            kep[1] = now
-            self.longest_by[(name, kind)] = max(self.longest_by.get((name, kind), 0.0), now - kep[0])
         ep = self._episode.get(name)
         if ep is None or now - ep[1] > self.clear_s:
             self._episode[name] = [now, now]

@@ -199,3 +199,14 @@ def test_a_gap_resync_counts_the_frames_lost_in_the_gap():
     assert rx.feed(_dyn(p, 15, 25.0), now=15 * PERIOD)     # frames 10-14 never came (50 ms + a period of silence)
     assert rx.resyncs == 1 and rx.lost_frames == 5
     assert all(rx.feed(_dyn(p, k, 25.0), now=k * PERIOD) for k in range(16, 30)) and rx.rejected_total == 0
+
+
+def test_only_conflicts_close_together_make_a_sustained_stretch():
+    """`hil analyze`'s command_payload_conflict_s: a forger winning every 35 ms counter is one stretch;
+    random CRC passes a few times a second (a flood) are not, though no 0.2 s goes by without one."""
+    period = 0.035
+    every_cycle = [1.0 + k * period for k in range(12)]
+    assert integrity.sustained_s(every_cycle, integrity.SUSTAINED_GAP_PERIODS * period) == pytest.approx(11 * period)
+    sporadic = [1.0, 1.15, 1.33, 1.5]                                   # 0.15-0.18 s apart: one 0.5 s episode before
+    assert integrity.sustained_s(sporadic, integrity.SUSTAINED_GAP_PERIODS * period) == 0.0
+    assert integrity.sustained_s([], 0.07) == 0.0

@@ -10,7 +10,7 @@ import numpy as np
 
 from dbc.codec import Receiver
 from dbc.contract import ScenarioInfo, VehicleState
-from dbc.integrity import StateGuard
+from dbc.integrity import SUSTAINED_GAP_PERIODS, StateGuard, sustained_s
 from dbc.messages import COMMAND_MESSAGES, STATE_MESSAGES, Command, command_assembler, scenario_assembler, state_assembler
 from tools.dbc_report import frame_bits_worst_case
 
@@ -37,7 +37,7 @@ class DecodedTrace:
     conflict_longest_s: float = 0.0                                            # longest conflict episode
     conflict_episodes: int = 0
     state_conflict_unresolved_s: float = 0.0   # longest state conflict plausibility did not tell apart
-    command_payload_conflict_s: float = 0.0    # longest run of two commands with one counter (the gate cannot tell)
+    command_payload_conflict_s: float = 0.0    # longest sustained run of two commands with one counter (the gate cannot tell)
     state_lost_contested_s: float = 0.0        # longest time without a usable state sample under a conflict or intruder
     plausibility: dict = field(default_factory=dict)                           # PlausibilityFilter.stats()
 
@@ -76,8 +76,14 @@ def decode(frames, contract) -> DecodedTrace:
     a file); assemble state samples, scenario and commands. Times are relative to the first
     frame with a timestamp."""
     guard = StateGuard()                         # as the ECU does: an implausible state sample is not used
+    command_conflicts = {name: [] for name in COMMAND_MESSAGES}     # times of the payload conflicts on each
+
+    def on_payload_conflict(name, counter, t):
+        guard.judge.rival(name, counter, t)
+        if name in command_conflicts:
+            command_conflicts[name].append(t)
     receiver = Receiver(contract, clock=lambda: 0.0, rhythm=STATE_MESSAGES + COMMAND_MESSAGES,
-                        on_payload_conflict=guard.judge.rival)
+                        on_payload_conflict=on_payload_conflict)
     probe = _LockstepProbe(contract)
     states, scenarios, commands = state_assembler(), scenario_assembler(), command_assembler()
     out = DecodedTrace(t0=None)
@@ -130,7 +136,8 @@ def decode(frames, contract) -> DecodedTrace:
     out.receiver = receiver.stats()
     out.conflict_longest_s, out.conflict_episodes = receiver.conflicts.longest_s, receiver.conflicts.episodes
     out.state_conflict_unresolved_s = guard.judge.unresolved_longest_s
-    out.command_payload_conflict_s = max([receiver.conflicts.longest_by.get((n, "payload"), 0.0) for n in COMMAND_MESSAGES])
+    out.command_payload_conflict_s = max(sustained_s(times, SUSTAINED_GAP_PERIODS * contract.spec(name).cycle_time_s)
+                                         for name, times in command_conflicts.items())
     out.plausibility = guard.plausibility.stats()
     return out
 
