@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -228,11 +229,11 @@ def run_session(bus_spec: str, scenario: str, controller: str, out_dir, lockstep
         p = paths[key]
         result[key.replace("_summary", "")] = json.loads(p.read_text()) if p.exists() else None
     # CPU seconds of the processes forked from a zygote (not in this process's RUSAGE_CHILDREN), by role
-    forked = [(zygote.ROLES.get(p.args[2], "other"), p.cpu_s) for p in [proc for proc, _ in procs] + servers
-              if getattr(p, "cpu_s", None) is not None]
-    result["forked_cpu_s"] = {}
-    for role, cpu_s in forked:
-        result["forked_cpu_s"][role] = round(result["forked_cpu_s"].get(role, 0.0) + cpu_s, 3)
+    forked = Counter()
+    for p in [proc for proc, _ in procs] + servers:
+        if getattr(p, "cpu_s", None) is not None:
+            forked[zygote.ROLES.get(p.args[2], "other")] += p.cpu_s
+    result["forked_cpu_s"] = {role: round(cpu_s, 3) for role, cpu_s in forked.items()}
     result["plant_returncode"] = plant.returncode
     result["ecu_returncode"] = ecu.returncode
     result["events"] = events

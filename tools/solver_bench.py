@@ -80,27 +80,10 @@ def involuntary_switches() -> int:
     return resource.getrusage(resource.RUSAGE_THREAD).ru_nivcsw
 
 
-def _solve(c, nx: int, step: Step) -> None:
-    """The calls of one step, untimed (priming)."""
-    c.meas[:] = step.meas
-    c.online()
-    c.w0[:] = step.w0
-    c.prep()
-    c.online_tick()
-    np.subtract(c.x0, c.w0[:nx], out=c.dlbx[:nx])
-    c.dubx[:nx] = c.dlbx[:nx]
-    c.qp()
-
-
-def solve_step(ctrl, i: int, step: Step, gap_s: float, primed: bool = False) -> tuple[dict, int, float]:
-    """One recorded step again: (phase times [ms] and preempted 0/1, QP iterations, max |dw - recorded|).
-    `primed`: an untimed solve of the same step first (module docstring, 3)."""
-    c, nx = ctrl._c, ctrl.layout.nx
+def _solve(c, nx: int, i: int, step: Step) -> tuple[dict, int]:
+    """The C calls of recorded step i as the ECU makes them, each timed: (phase times [ms] and
+    preempted 0/1, the QP's return code)."""
     perf = time.perf_counter
-    if gap_s > 0:
-        time.sleep(gap_s)
-    if primed:
-        _solve(c, nx, step)
     c.meas[:] = step.meas
     if c.online():                  # the preparation's x_0 and p from the snapshot (not timed:
         raise RuntimeError(f"step {i}: online() failed")   # the ECU does it before the prep)
@@ -118,9 +101,21 @@ def solve_step(ctrl, i: int, step: Step, gap_s: float, primed: bool = False) -> 
     preempted = involuntary_switches() != switches
     if rc_prep or rc_online:
         raise RuntimeError(f"step {i}: prep rc {rc_prep}, online rc {rc_online}")
-    c.lib.hil_qp_stats(c._stats)
     times = {"prep": (t1 - t0) * 1e3, "qp": (t3 - t2) * 1e3, "feedback": (t3 - t1) * 1e3, "solve": (t3 - t0) * 1e3,
              "preempted": preempted}
+    return times, rc_qp
+
+
+def solve_step(ctrl, i: int, step: Step, gap_s: float, primed: bool = False) -> tuple[dict, int, float]:
+    """One recorded step again: (phase times [ms] and preempted 0/1, QP iterations, max |dw - recorded|).
+    `primed`: the same calls once before, their result unused (module docstring, 3)."""
+    c, nx = ctrl._c, ctrl.layout.nx
+    if gap_s > 0:
+        time.sleep(gap_s)
+    if primed:
+        _solve(c, nx, i, step)
+    times, rc_qp = _solve(c, nx, i, step)
+    c.lib.hil_qp_stats(c._stats)
     diff = float(np.max(np.abs(c.dw - step.dw))) if rc_qp == 0 else float("inf")
     return times, int(c._stats[1]), diff
 
