@@ -17,7 +17,7 @@ DESCRIPTION = """Integrated NMPC ECU (steering + four-wheel differential braking
 The closed-loop bench against the plant model is `hil bench` (tools/): the ECU package does
 not import the plant.
 
-Controllers: planar (integrated NMPC, 15 states), nl-bicycle (Dugoff bicycle), lin-bicycle.
+Controllers: planar (integrated NMPC, 14 states), nl-bicycle (Dugoff bicycle), lin-bicycle.
 """
 
 

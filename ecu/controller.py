@@ -220,8 +220,7 @@ class Controller:
         if self._warm is None:
             X = np.tile(x0, (lay.N + 1, 1))
             k = np.arange(lay.N + 1)
-            X[:, 4] = x0[4] + x0[0] * L.TS * k * math.cos(x0[3])
-            X[:, 5] = x0[5] + x0[0] * L.TS * k * math.sin(x0[3])
+            X[:, L.Y] = x0[L.Y] + x0[L.VX] * L.TS * k * math.sin(x0[L.PSI])
             return lay.join(X, np.zeros((lay.N, lay.nu)))
         X, U = lay.split(self._warm)
         Xs = np.vstack([X[1:], X[-1:]])
@@ -311,11 +310,12 @@ class Controller:
         if not self._usable(raw):
             return None
         i = lay.x_index(1)
-        angle = min(max(float(c.w0[i + 6] + c.dw[i + 6]), -limits.ROAD_WHEEL_ANGLE_MAX_RAD),
+        angle = min(max(float(c.w0[i + L.DELTA] + c.dw[i + L.DELTA]), -limits.ROAD_WHEEL_ANGLE_MAX_RAD),
                     limits.ROAD_WHEEL_ANGLE_MAX_RAD)
         if not lay.has_brakes:
             return angle, np.zeros(4)
-        tb = (c.w0[i + 11:i + 15] + c.dw[i + 11:i + 15]) * L.TORQUE_SCALE_NM
+        cal = slice(i + L.TB_CAL.start, i + L.TB_CAL.stop)
+        tb = (c.w0[cal] + c.dw[cal]) * L.TORQUE_SCALE_NM
         return angle, np.clip(tb, 0.0, limits.BRAKE_TORQUE_MAX_NM)
 
     def _usable(self, raw: RawSolve) -> bool:
@@ -351,7 +351,7 @@ class Controller:
                 self._warm = None
         Xo, Uo = X.copy(), U[:, :lay.nc].copy()
         if lay.has_brakes:
-            Xo[:, 7:15] *= L.TORQUE_SCALE_NM
+            Xo[:, L.TB] *= L.TORQUE_SCALE_NM
             Uo[:, 1:5] *= L.TORQUE_SCALE_NM
         return SolveResult(ok=ok, status=status, iterations=int(raw.sqp_iterations), qp_iterations=int(raw.qp_iterations),
                            cost=float(c.f[0]), solve_time_s=raw.solve_time_s, feedback_time_s=raw.feedback_time_s, plan_x=Xo, plan_u=Uo,
@@ -367,9 +367,9 @@ class Controller:
             raise RuntimeError("no feasible plan yet (call solve() first)")
         k = min(max(int(steps_ahead), 1), self.layout.N)
         xk = self._plan_x[k]
-        angle = float(np.clip(xk[6], -limits.ROAD_WHEEL_ANGLE_MAX_RAD, limits.ROAD_WHEEL_ANGLE_MAX_RAD))
+        angle = float(np.clip(xk[L.DELTA], -limits.ROAD_WHEEL_ANGLE_MAX_RAD, limits.ROAD_WHEEL_ANGLE_MAX_RAD))
         if self.layout.has_brakes:
-            tb = tuple(float(np.clip(xk[11 + j] * L.TORQUE_SCALE_NM, 0.0, limits.BRAKE_TORQUE_MAX_NM[j]))
+            tb = tuple(float(np.clip(xk[L.TB_CAL.start + j] * L.TORQUE_SCALE_NM, 0.0, limits.BRAKE_TORQUE_MAX_NM[j]))
                        for j in range(4))
         else:
             tb = (0.0, 0.0, 0.0, 0.0)

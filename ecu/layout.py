@@ -29,10 +29,18 @@ CONTROLLERS = ("planar", "nl-bicycle", "lin-bicycle")
 N = limits.HORIZON_STEPS
 TS = limits.ECU_CYCLE_S
 
-PLANAR_STATES = ("vx", "vy", "r", "psi", "x", "y", "delta",
+# No longitudinal position x: no cost, constraint or dynamics of the OCP reads it (the
+# references over the horizon are online data, computed from the measured x in ecu.online),
+# so it was a dead state that only widened HPIPM's Riccati blocks (docs/models.md §3).
+PLANAR_STATES = ("vx", "vy", "r", "psi", "y", "delta",
                  "tb_act_fl", "tb_act_fr", "tb_act_rl", "tb_act_rr",
                  "tb_cal_fl", "tb_cal_fr", "tb_cal_rl", "tb_cal_rr")
-BICYCLE_STATES = PLANAR_STATES[:7]
+BICYCLE_STATES = PLANAR_STATES[:6]
+# state indices, by name (the bicycles' states are the planar model's first six)
+VX, VY, R, PSI, Y, DELTA = (PLANAR_STATES.index(n) for n in ("vx", "vy", "r", "psi", "y", "delta"))
+TB_ACT = slice(PLANAR_STATES.index("tb_act_fl"), PLANAR_STATES.index("tb_act_rr") + 1)   # kN m, fl fr rl rr
+TB_CAL = slice(PLANAR_STATES.index("tb_cal_fl"), PLANAR_STATES.index("tb_cal_rr") + 1)   # kN m, fl fr rl rr
+TB = slice(TB_ACT.start, TB_CAL.stop)                                                     # both groups
 PLANAR_CONTROLS = ("d_delta", "d_tb_fl", "d_tb_fr", "d_tb_rl", "d_tb_rr")
 BICYCLE_CONTROLS = ("d_delta",)
 # One slack per stage relaxes all soft rows of that stage (an L-infinity relaxation in
@@ -106,7 +114,7 @@ class Layout:
 
     @property
     def has_brakes(self) -> bool:
-        return self.nx == 15
+        return "tb_cal_fl" in self.states
 
     def x_index(self, k: int) -> int:
         return k * (self.nx + self.nu)
@@ -133,14 +141,13 @@ class Layout:
     def state_bounds(self):
         lb = np.full(self.nx, -INF)
         ub = np.full(self.nx, INF)
-        lb[0], ub[0] = limits.SPEED_MIN_MPS, limits.SPEED_MAX_MPS          # (7)
-        lb[6], ub[6] = -limits.ROAD_WHEEL_ANGLE_MAX_RAD, limits.ROAD_WHEEL_ANGLE_MAX_RAD  # (10)
+        lb[VX], ub[VX] = limits.SPEED_MIN_MPS, limits.SPEED_MAX_MPS          # (7)
+        lb[DELTA], ub[DELTA] = -limits.ROAD_WHEEL_ANGLE_MAX_RAD, limits.ROAD_WHEEL_ANGLE_MAX_RAD  # (10)
         if self.has_brakes:                                                  # (13)-(14)
             # on the commanded torque only: the actual torque follows it through a
             # first-order lag, a convex combination of values in [0, max], so a box on
             # it is redundant (and would only add active bounds to the IPM)
-            for j, tmax in enumerate(limits.BRAKE_TORQUE_MAX_NM):
-                lb[11 + j], ub[11 + j] = 0.0, tmax / TORQUE_SCALE_NM
+            lb[TB_CAL], ub[TB_CAL] = 0.0, np.array(limits.BRAKE_TORQUE_MAX_NM) / TORQUE_SCALE_NM
         return lb, ub
 
     def control_bounds(self):

@@ -1,6 +1,6 @@
 """Prediction models (CasADi, build time only): planar double-track and two bicycles.
 
-planar      docs/models.md §3.1, paper (B.1)-(B.14): 15 states, lateral forces F_y = C_alpha^non * alpha
+planar      docs/models.md §3.1, paper (B.1)-(B.14): 14 states (no x position, ecu.layout), lateral forces F_y = C_alpha^non * alpha
             with the Dugoff-scaled per-wheel stiffness as online data (docs/models.md §3.4),
             F_x = (T_e - T_b,act)/r_eff, first-order brake lags. Normal loads (22)-(23)
             only feed the constraints (no algebraic loop).
@@ -29,10 +29,11 @@ def _unpack_p(p):
 
 
 def planar(x, u, p, veh: Vehicle):
-    vx, vy, r, psi, _xp, _yp, delta = (x[i] for i in range(7))
+    vx, vy, r, psi, delta = x[L.VX], x[L.VY], x[L.R], x[L.PSI], x[L.DELTA]
     # brake torques are in kN m inside the OCP (ecu.layout.TORQUE_SCALE_NM)
-    tb_act = [L.TORQUE_SCALE_NM * x[7 + j] for j in range(4)]
-    tb_cal = [x[11 + j] for j in range(4)]
+    tb_act_kn = [x[L.TB_ACT.start + j] for j in range(4)]
+    tb_act = [L.TORQUE_SCALE_NM * t for t in tb_act_kn]
+    tb_cal = [x[L.TB_CAL.start + j] for j in range(4)]
     d_delta = u[0]
     d_tb = [u[1 + j] for j in range(4)]
     c_alpha, drive, _mu = _unpack_p(p)
@@ -59,10 +60,9 @@ def planar(x, u, p, veh: Vehicle):
     lag = [veh.brake_lag_front_s, veh.brake_lag_front_s, veh.brake_lag_rear_s, veh.brake_lag_rear_s]
     xdot = ca.vertcat(
         vx_dot, vy_dot, r_dot, r,
-        vx * ca.cos(psi) - vy * ca.sin(psi),
         vx * ca.sin(psi) + vy * ca.cos(psi),
         d_delta,
-        *[(tb_cal[j] - x[7 + j]) / lag[j] for j in range(4)],
+        *[(tb_cal[j] - tb_act_kn[j]) / lag[j] for j in range(4)],
         *d_tb)
 
     ax = vx_dot - vy * r
@@ -79,7 +79,7 @@ def planar(x, u, p, veh: Vehicle):
 
 
 def _bicycle(x, u, cf, cr, fxf, veh: Vehicle, linear: bool):
-    vx, vy, r, psi, _xp, _yp, delta = (x[i] for i in range(7))
+    vx, vy, r, psi, delta = x[L.VX], x[L.VY], x[L.R], x[L.PSI], x[L.DELTA]
     lf, lr = veh.lf_m, veh.lr_m
     m, izz = veh.mass_kg, veh.yaw_inertia_kgm2
     if linear:                                                           # (C.1)
@@ -96,7 +96,6 @@ def _bicycle(x, u, cf, cr, fxf, veh: Vehicle, linear: bool):
         vy_dot = (fxf * s + cf * af * c + cr * ar) / m - vx * r
         r_dot = ((fxf * s + cf * af * c) * lf - cr * ar * lr) / izz
     xdot = ca.vertcat(vx_dot, vy_dot, r_dot, r,
-                      vx * ca.cos(psi) - vy * ca.sin(psi),
                       vx * ca.sin(psi) + vy * ca.cos(psi), u[0])
     aux = dict(ax=vx_dot - vy * r, ay=vy_dot + vx * r, vx_dot=vx_dot, vy_dot=vy_dot)
     return xdot, aux

@@ -61,7 +61,7 @@ def _rk4(f, x, u, p, h, substeps):
 
 def _path_rows(lay: L.Layout, aux, x, u, p, veh: Vehicle):
     """The soft path rows of lay.path, in its order, each already minus its slack."""
-    vx, vy = x[0], x[1]
+    vx, vy = x[L.VX], x[L.VY]
     mu = p[L.P_MU]
     beta = vy / vx
     beta_rate = (aux["vy_dot"] * vx - vy * aux["vx_dot"]) / vx ** 2
@@ -76,8 +76,8 @@ def _path_rows(lay: L.Layout, aux, x, u, p, veh: Vehicle):
         # (18) rear/(front+eps) <= phi/(1-phi), phi = l_f/L + h a_x/(g L), cleared of the division
         phi = veh.lf_m / veh.wheelbase_m + veh.cg_height_m * aux["ax"] / (G * veh.wheelbase_m)
         ts = L.TORQUE_SCALE_NM / IBD_TORQUE_SCALE_NM
-        front = ts * (x[7] + x[8]) + veh.ibd_epsilon_nm / IBD_TORQUE_SCALE_NM
-        rear = ts * (x[9] + x[10])
+        front = ts * (x[L.TB_ACT.start] + x[L.TB_ACT.start + 1]) + veh.ibd_epsilon_nm / IBD_TORQUE_SCALE_NM
+        rear = ts * (x[L.TB_ACT.start + 2] + x[L.TB_ACT.start + 3])
         rows["ibd"] = p[L.P_IBD] * (rear * (1 - phi) - phi * front)
     return [rows[name] - u[lay.nc + slack] for name, slack in lay.path]
 
@@ -91,16 +91,16 @@ def stage_residuals(lay: L.Layout, x, refs, w: dict, scale=1.0, y_weight=None):
     """The least-squares residuals on the state of one stage k >= 1 (refs = stage_refs(p, k))."""
     yref, psiref, rref, vxref, vxw = refs
     wy = w["y"] if y_weight is None else y_weight
-    res = [ca.sqrt(wy * scale) * (x[5] - yref),
-           ca.sqrt(w["psi"] * scale) * (x[3] - psiref),
-           ca.sqrt(w["yaw_rate"] * scale) * (x[2] - rref),
-           ca.sqrt(w["road_wheel_angle"] * scale) * x[6],
-           ca.sqrt(w["vy"] * scale) * x[1],
-           ca.sqrt(vxw * scale) * (x[0] - vxref)]
+    res = [ca.sqrt(wy * scale) * (x[L.Y] - yref),
+           ca.sqrt(w["psi"] * scale) * (x[L.PSI] - psiref),
+           ca.sqrt(w["yaw_rate"] * scale) * (x[L.R] - rref),
+           ca.sqrt(w["road_wheel_angle"] * scale) * x[L.DELTA],
+           ca.sqrt(w["vy"] * scale) * x[L.VY],
+           ca.sqrt(vxw * scale) * (x[L.VX] - vxref)]
     if lay.has_brakes:
         kn = L.TORQUE_SCALE_NM  # weights are per (N m)^2, states in kN m
-        res += [ca.sqrt(w["brake_torque_act"] * scale) * kn * x[7 + j] for j in range(4)]
-        res += [ca.sqrt(w["brake_torque_cal"] * scale) * kn * x[11 + j] for j in range(4)]
+        res += [ca.sqrt(w["brake_torque_act"] * scale) * kn * x[L.TB_ACT.start + j] for j in range(4)]
+        res += [ca.sqrt(w["brake_torque_cal"] * scale) * kn * x[L.TB_CAL.start + j] for j in range(4)]
     return res
 
 
@@ -120,7 +120,7 @@ def stage_linear_cost(lay: L.Layout, x, u, w: dict, tun: Tuning, with_state: boo
     torque ~tol above zero instead of at it)."""
     lin = tun.soft_l1 * ca.sum1(u[lay.nc:])
     if lay.has_brakes and with_state:
-        lin = lin + w["brake_torque_l1"] * L.TORQUE_SCALE_NM * ca.sum1(x[11:15])
+        lin = lin + w["brake_torque_l1"] * L.TORQUE_SCALE_NM * ca.sum1(x[L.TB_CAL])
     return lin
 
 

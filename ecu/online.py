@@ -78,7 +78,7 @@ def online_data(controller: str, veh: Vehicle, vx_weight: float, m, xp=np):
     s = _fields(m)
     # x_0: the measured state; brake torques in kN m, the commanded ones (Tb_cal) are the last
     # issued command, or the measured torques before any command went out
-    parts = [s.vx_mps, s.vy_mps, s.yaw_rate_radps, s.yaw_rad, s.x_m, s.y_m, s.road_wheel_angle_rad]
+    parts = [s.vx_mps, s.vy_mps, s.yaw_rate_radps, s.yaw_rad, s.y_m, s.road_wheel_angle_rad]   # ecu.layout's order
     if lay.has_brakes:
         kn = L.TORQUE_SCALE_NM
         tmax = xp.asarray(np.array(limits.BRAKE_TORQUE_MAX_NM, float))

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dbc.limits import BRAKE_TORQUE_MAX_NM, ROAD_WHEEL_ANGLE_MAX_RAD
+from ecu import layout as L
 
 
 @dataclass
@@ -43,12 +44,12 @@ class Outcome:
 
 
 def plan_commands(plan_x: np.ndarray, has_brakes: bool) -> np.ndarray:
-    """(N, 5) setpoints for steps 1..N of a plan: road-wheel angle (state 6) and the commanded
-    brake torques Tb_cal (states 11-14, N m), clipped to the shared limits like Controller.command."""
+    """(N, 5) setpoints for steps 1..N of a plan: road-wheel angle (state delta) and the commanded
+    brake torques Tb_cal (N m), clipped to the shared limits like Controller.command."""
     plan = np.zeros((len(plan_x) - 1, 5))
-    plan[:, 0] = np.clip(plan_x[1:, 6], -ROAD_WHEEL_ANGLE_MAX_RAD, ROAD_WHEEL_ANGLE_MAX_RAD)
+    plan[:, 0] = np.clip(plan_x[1:, L.DELTA], -ROAD_WHEEL_ANGLE_MAX_RAD, ROAD_WHEEL_ANGLE_MAX_RAD)
     if has_brakes:
-        plan[:, 1:] = np.clip(plan_x[1:, 11:15], 0.0, BRAKE_TORQUE_MAX_NM)
+        plan[:, 1:] = np.clip(plan_x[1:, L.TB_CAL], 0.0, BRAKE_TORQUE_MAX_NM)
     return plan
 
 

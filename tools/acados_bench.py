@@ -164,8 +164,8 @@ class AcadosRival:
         r = {"prep_ms": (t1 - t0) * 1e3, "feedback_ms": (t2 - t1) * 1e3, "qp_ms": a.stat("time_qp") * 1e3,
              "qp_iter": a.qp_iterations(), "status": int(status), "preempted": preempted,
              "diff": float(np.max(np.abs(lay.join(Xs, Us) - s["w_ref"]))) if ok else float("inf"),
-             "steer_diff_rad": float(dX[:, 6].max()) if ok else float("inf"),
-             "brake_diff_nm": (float(dX[:, 11:15].max()) * L.TORQUE_SCALE_NM if lay.has_brakes else 0.0) if ok else float("inf")}
+             "steer_diff_rad": float(dX[:, L.DELTA].max()) if ok else float("inf"),
+             "brake_diff_nm": (float(dX[:, L.TB_CAL].max()) * L.TORQUE_SCALE_NM if lay.has_brakes else 0.0) if ok else float("inf")}
         self.results.setdefault(gap_s, []).append(r)
     def take(self, out: dict, regime: str) -> dict:
         """The figures of one regime into out (acados_* keys, ratios); returns its times per phase."""

@@ -34,8 +34,8 @@ def test_zero_reference_straight_gives_zero_plan(controllers, name):
     for _ in range(3):
         res = ctrl.solve(state(), scenario(amplitude=0.0))
         assert res.ok, res.status
-    assert np.max(np.abs(res.plan_x[:, 6])) < 1e-6          # steering
-    assert np.max(np.abs(res.plan_x[:, 5])) < 1e-6          # lateral position
+    assert np.max(np.abs(res.plan_x[:, L.DELTA])) < 1e-6    # steering
+    assert np.max(np.abs(res.plan_x[:, L.Y])) < 1e-6        # lateral position
     angle, tb = ctrl.command()
     assert abs(angle) < 1e-6
     if ctrl.layout.has_brakes:
@@ -43,7 +43,7 @@ def test_zero_reference_straight_gives_zero_plan(controllers, name):
         # kN m) with the Tb_cal >= 0 multiplier ~0.01 (the linear brake cost), which leaves
         # the torque ~1e-2 kN m above its bound: tens of N m out of 4900 at the far end of
         # the horizon (less than 1 %), and what is commanded now stays well below that
-        assert np.max(np.abs(res.plan_x[:, 7:15])) < 50.0   # N m, whole horizon
+        assert np.max(np.abs(res.plan_x[:, L.TB])) < 50.0   # N m, whole horizon
     assert max(tb) < 20.0                                     # N m: < 0.05 m/s^2 of deceleration
 
 
@@ -56,14 +56,15 @@ def test_mirrored_lane_change_gives_mirrored_plan(controllers, name):
     ctrl.reset()
     b = ctrl.solve(_mirror_state(st), scenario(amplitude=-3.5))
     assert a.ok and b.ok
-    odd = [1, 2, 3, 5, 6]                                     # vy, r, psi, y, delta flip sign
+    odd = [L.VY, L.R, L.PSI, L.Y, L.DELTA]                    # flip sign
     np.testing.assert_allclose(b.plan_x[:, odd], -a.plan_x[:, odd], atol=1e-6)
-    np.testing.assert_allclose(b.plan_x[:, [0, 4]], a.plan_x[:, [0, 4]], atol=1e-6)
+    np.testing.assert_allclose(b.plan_x[:, L.VX], a.plan_x[:, L.VX], atol=1e-6)
     if ctrl.layout.has_brakes:
-        swap = [8, 7, 10, 9, 12, 11, 14, 13]                  # fl<->fr, rl<->rr (act and cal)
-        np.testing.assert_allclose(b.plan_x[:, 7:15], a.plan_x[:, swap], atol=1e-3)
-        assert np.max(a.plan_x[:, 7:15]) > 10.0               # the case really brakes
-    assert np.max(np.abs(a.plan_x[:, 6])) > 1e-3
+        act, cal = L.TB_ACT.start, L.TB_CAL.start
+        swap = [act + 1, act, act + 3, act + 2, cal + 1, cal, cal + 3, cal + 2]   # fl<->fr, rl<->rr (act and cal)
+        np.testing.assert_allclose(b.plan_x[:, L.TB], a.plan_x[:, swap], atol=1e-3)
+        assert np.max(a.plan_x[:, L.TB]) > 10.0               # the case really brakes
+    assert np.max(np.abs(a.plan_x[:, L.DELTA])) > 1e-3
 
 
 @pytest.mark.parametrize("field,value,match", [
@@ -116,11 +117,11 @@ def test_generated_solver_converges_to_reference(controllers, name):
     w_ref = _reference_solution(ctrl)
     X_ref, U_ref = ctrl.layout.split(w_ref)
     X, _ = ctrl.layout.split(ctrl._c.x.copy())
-    np.testing.assert_allclose(X[:, 5], X_ref[:, 5], atol=2e-3)     # y [m]
-    np.testing.assert_allclose(X[:, 6], X_ref[:, 6], atol=1e-3)     # delta [rad]
-    np.testing.assert_allclose(X[:, 2], X_ref[:, 2], atol=2e-3)     # r [rad/s]
+    np.testing.assert_allclose(X[:, L.Y], X_ref[:, L.Y], atol=2e-3)     # y [m]
+    np.testing.assert_allclose(X[:, L.DELTA], X_ref[:, L.DELTA], atol=1e-3)     # delta [rad]
+    np.testing.assert_allclose(X[:, L.R], X_ref[:, L.R], atol=2e-3)     # r [rad/s]
     if ctrl.layout.has_brakes:
-        np.testing.assert_allclose(X[:, 11:15], X_ref[:, 11:15], atol=0.03)  # Tb_cal [kN m]
+        np.testing.assert_allclose(X[:, L.TB_CAL], X_ref[:, L.TB_CAL], atol=0.03)  # Tb_cal [kN m]
 
 
 @pytest.mark.parametrize("name", CONTROLLERS)
@@ -148,11 +149,11 @@ def test_plan_satisfies_constraints(controllers, name, case):
     ul, uu = lay.control_bounds()
     assert np.all(X[1:] >= xl - tol) and np.all(X[1:] <= xu + tol)
     assert np.all(U >= ul - tol) and np.all(U <= uu + tol)
-    assert np.all(np.abs(res.plan_x[1:, 6]) <= limits.ROAD_WHEEL_ANGLE_MAX_RAD + tol)
+    assert np.all(np.abs(res.plan_x[1:, L.DELTA]) <= limits.ROAD_WHEEL_ANGLE_MAX_RAD + tol)
     assert np.all(np.abs(res.plan_u[:, 0]) <= limits.ROAD_WHEEL_RATE_MAX_RADPS + tol)
     if lay.has_brakes:
-        assert np.all(res.plan_x[:, 11:15] <= np.array(limits.BRAKE_TORQUE_MAX_NM) + 1e-3)
-        assert np.all(res.plan_x[:, 7:15] >= -1e-3)
+        assert np.all(res.plan_x[:, L.TB_CAL] <= np.array(limits.BRAKE_TORQUE_MAX_NM) + 1e-3)
+        assert np.all(res.plan_x[:, L.TB] >= -1e-3)
     # soft rows: violation only up to the reported slack (plus the RTI linearisation error,
     # the plan is one Newton step from the last linearisation)
     nlp = build_nlp(name)
@@ -176,15 +177,15 @@ def test_command_walks_along_the_last_plan(controllers):
     for j in (1, 2, 7, L.N, L.N + 5):
         angle, tb = ctrl.command(steps_ahead=j)
         k = min(j, L.N)
-        assert angle == pytest.approx(res.plan_x[k, 6])
-        np.testing.assert_allclose(tb, np.clip(res.plan_x[k, 11:15], 0, None), atol=1e-9)
+        assert angle == pytest.approx(res.plan_x[k, L.DELTA])
+        np.testing.assert_allclose(tb, np.clip(res.plan_x[k, L.TB_CAL], 0, None), atol=1e-9)
     # the issued torques become the Tb_cal memory of the next solve
     ctrl.command(1)
     x0 = ctrl.measured_x0(state(**MID_MANOEUVRE))
-    np.testing.assert_allclose(x0[11:15] * L.TORQUE_SCALE_NM, np.clip(res.plan_x[1, 11:15], 0, None), atol=1e-9)
+    np.testing.assert_allclose(x0[L.TB_CAL] * L.TORQUE_SCALE_NM, np.clip(res.plan_x[1, L.TB_CAL], 0, None), atol=1e-9)
     ctrl.reset()
     x0 = ctrl.measured_x0(state(**MID_MANOEUVRE))
-    np.testing.assert_allclose(x0[11:15] * L.TORQUE_SCALE_NM, MID_MANOEUVRE["tb"])
+    np.testing.assert_allclose(x0[L.TB_CAL] * L.TORQUE_SCALE_NM, MID_MANOEUVRE["tb"])
 
 
 def test_bicycle_commands_no_brakes(controllers):
@@ -204,7 +205,7 @@ def test_pre_braking_tracks_speed_ramp_with_ibd(controllers):
     for _ in range(3):
         res = ctrl.solve(st, sc)
         assert res.ok
-    tb = res.plan_x[:, 11:15]
+    tb = res.plan_x[:, L.TB_CAL]
     assert tb[1:].sum() > 100.0                                  # it brakes
     front, rear = tb[5:, :2].sum(axis=1), tb[5:, 2:].sum(axis=1)
     assert np.all(front >= rear)                                 # IBD keeps the rear below the front

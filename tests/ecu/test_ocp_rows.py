@@ -22,9 +22,9 @@ def test_kamm_circles_imply_gg():
     rng = np.random.default_rng(0)
     for _ in range(500):
         xv = np.zeros(lay.nx)
-        xv[0] = rng.uniform(5.0, 40.0)
-        xv[1], xv[2], xv[6] = rng.normal(0, 1.0), rng.normal(0, 0.5), rng.uniform(-0.5, 0.5)
-        xv[7:11] = rng.uniform(0.0, 3.0, 4)            # kN m
+        xv[L.VX] = rng.uniform(5.0, 40.0)
+        xv[L.VY], xv[L.R], xv[L.DELTA] = rng.normal(0, 1.0), rng.normal(0, 0.5), rng.uniform(-0.5, 0.5)
+        xv[L.TB_ACT] = rng.uniform(0.0, 3.0, 4)        # kN m
         pv = np.zeros(lay.np)
         pv[L.P_CALPHA:L.P_CALPHA + 4] = rng.uniform(2e4, 1.2e5, 4)
         pv[L.P_DRIVE] = rng.uniform(0.0, 2000.0)

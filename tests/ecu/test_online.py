@@ -51,8 +51,8 @@ def test_online_data_spot_values(controllers):
     ctrl.reset()
     sc = scenario(prebrake=4.0)                          # window from x = 10 m to the trigger at 60 m
     x0, p = ctrl.online_data_numpy(state(vx=25.0, x=20.0, tb=(-5.0, 9000.0, 100.0, 0.0)), sc)
-    assert x0[7] == 0.0 and x0[8] == limits.BRAKE_TORQUE_MAX_NM[1] / L.TORQUE_SCALE_NM   # clamped into the box
-    np.testing.assert_array_equal(x0[11:15], x0[7:11])  # nothing issued yet: Tb_cal starts at the measured torque
+    assert x0[L.TB_ACT][0] == 0.0 and x0[L.TB_ACT][1] == limits.BRAKE_TORQUE_MAX_NM[1] / L.TORQUE_SCALE_NM   # clamped into the box
+    np.testing.assert_array_equal(x0[L.TB_CAL], x0[L.TB_ACT])  # nothing issued yet: Tb_cal starts at the measured torque
     assert p[L.P_IBD] == 1.0                             # inside the pre-braking window
     xs = 20.0 + 25.0 * L.TS * np.arange(1, L.N + 1)
     inside = xs < sc.trigger_x_m

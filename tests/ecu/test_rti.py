@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from ecu_cases import scenario, state
 
+from ecu import layout as L
 from ecu.layout import TS
 
 
@@ -56,14 +57,14 @@ def test_prepare_plus_feedback_is_one_sqpmethod_step_over_a_closed_loop(controll
         # there, while every other brake rate agrees to 4.8e-7. Those last rates are held to what moves the
         # torque by 1 N m over the interval (1e-3 kN m / TS = 2.9e-2 kN m/s, 0.4 % of the limit); x_N's
         # torques to 1e-3 kN m.
-        steer = [lay.x_index(j) + 6 for j in range(lay.N + 1)]
+        steer = [lay.x_index(j) + L.DELTA for j in range(lay.N + 1)]
         rates = np.zeros(x.size, bool)
         for j in range(lay.N):
             rates[lay.u_index(j) + 1:lay.u_index(j) + len(lay.controls)] = True   # d_tb_* (none for a bicycle)
         last_rates, terminal = np.zeros(x.size, bool), np.zeros(x.size, bool)
         if lay.has_brakes:
             last_rates[lay.u_index(lay.N - 1) + 1:lay.u_index(lay.N - 1) + len(lay.controls)] = True
-            terminal[lay.x_index(lay.N) + 7:lay.x_index(lay.N) + 15] = True
+            terminal[lay.x_index(lay.N) + L.TB.start:lay.x_index(lay.N) + L.TB.stop] = True
         flat = last_rates | terminal
         np.testing.assert_allclose(x[steer], x_ref[steer], rtol=0, atol=1e-6)
         np.testing.assert_allclose(x[last_rates], x_ref[last_rates], rtol=0, atol=1e-3 / TS)
@@ -119,7 +120,7 @@ def test_feedback_on_a_newer_snapshot(controllers):
     np.testing.assert_allclose(c.x[:lay.nx], ctrl.measured_x0(newer), atol=1e-6)   # the plan starts at the tick's state (IPM tolerance)
     assert not np.allclose(w_lin[:lay.nx], c.x[:lay.nx])
     i = lay.x_index(1)
-    assert command[0] == pytest.approx(c.x[i + 6])
+    assert command[0] == pytest.approx(c.x[i + L.DELTA])
     # the step satisfies the dynamics linearised at the preparation's point: A dw within the prepared bounds
     a = np.array(ca.DM(prep.sparsity_out(2), c.a).full())
     eq = np.isclose(c.lba, c.uba)
