@@ -18,6 +18,11 @@
    of the same step. It splits the cold penalty: what remains with the solver's code and data
    just used (the machine's own wake-up after the sleep) against what priming takes away (the
    caches). A diagnostic only: the ECU does not solve twice.
+4. With --spun, a fourth: 35 ms apart, the gap spent spinning on the clock instead of sleeping
+   (the core never idles, the solver's code and data are not touched). Against the sleeping
+   regime it shows what of the cold penalty is the machine's idle itself: on a VM the host runs
+   others on the core while the guest sleeps, and the solve after it pays for that. A diagnostic
+   too: the ECU sleeps between cycles (ecu/scheduler.py), it does not hold a core.
 
 Only the C calls are timed (time.perf_counter around each foreign call, as the ECU does).
 On a shared machine a solve the scheduler interrupts takes a time slice of someone else's
@@ -43,6 +48,8 @@ from dbc import limits  # noqa: E402
 
 PHASES = ("solve", "prep", "feedback", "qp")
 REGIMES = {"warm": 0.0, "cold": limits.ECU_CYCLE_S}   # sleep between solves [s]
+DIAGNOSTICS = {"primed": dict(primed=True, desc="primed (35 ms apart, solved twice)"),    # 35 ms apart, and ...
+               "spun": dict(spin=True, desc="spun (35 ms apart, spinning)")}              # (module docstring, 3 and 4)
 
 
 @dataclass
@@ -106,11 +113,16 @@ def _solve(c, nx: int, i: int, step: Step) -> tuple[dict, int]:
     return times, rc_qp
 
 
-def solve_step(ctrl, i: int, step: Step, gap_s: float, primed: bool = False) -> tuple[dict, int, float]:
+def solve_step(ctrl, i: int, step: Step, gap_s: float, primed: bool = False, spin: bool = False) -> tuple[dict, int, float]:
     """One recorded step again: (phase times [ms] and preempted 0/1, QP iterations, max |dw - recorded|).
-    `primed`: the same calls once before, their result unused (module docstring, 3)."""
+    `primed`: the same calls once before, their result unused; `spin`: the gap spent spinning, not
+    sleeping (module docstring, 3 and 4)."""
     c, nx = ctrl._c, ctrl.layout.nx
-    if gap_s > 0:
+    if gap_s > 0 and spin:
+        end = time.perf_counter() + gap_s
+        while time.perf_counter() < end:
+            pass
+    elif gap_s > 0:
         time.sleep(gap_s)
     if primed:
         _solve(c, nx, i, step)
@@ -121,7 +133,7 @@ def solve_step(ctrl, i: int, step: Step, gap_s: float, primed: bool = False) -> 
 
 
 def replay(ctrl, steps: list[Step], gap_s: float, other=None, progress: bool = False, desc: str = "replay",
-           primed: bool = False) -> dict:
+           primed: bool = False, spin: bool = False) -> dict:
     """Solve every recorded step again; per-phase times [ms], QP iterations, solution error.
     `other(i, gap_s)`, if given, is another solver's step i, run interleaved with ours (the
     order alternating step by step), so that both meet the same load."""
@@ -133,7 +145,7 @@ def replay(ctrl, steps: list[Step], gap_s: float, other=None, progress: bool = F
     for i, step in enumerate(tqdm(steps, desc=desc, unit="solve", file=sys.stderr, disable=not progress, leave=False)):
         if other is not None and i % 2 == 0:
             other(i, gap_s)
-        t, qp_iterations[i], diff = solve_step(ctrl, i, step, gap_s, primed)
+        t, qp_iterations[i], diff = solve_step(ctrl, i, step, gap_s, primed, spin)
         if other is not None and i % 2 == 1:
             other(i, gap_s)
         for phase in PHASES:
@@ -169,10 +181,11 @@ def load(path, ctrl) -> list[Step]:
 
 def bench(controller_name: str = "planar", scenario: str = "nominal", controller=None, progress: bool = True,
           reference=None, save_to=None, max_steps: int | None = None, against: str | None = None,
-          primed: bool = False) -> tuple[dict, dict]:
+          primed: bool = False, spun: bool = False) -> tuple[dict, dict]:
     """Record once (or load `reference`), replay in both regimes; the figures as a flat dict
     (see module docstring) and the per-solve times per regime. against="acados": the same
-    OCP built with acados (tools/acados_bench.py) replayed interleaved, with the ratios."""
+    OCP built with acados (tools/acados_bench.py) replayed interleaved, with the ratios.
+    primed / spun: the diagnostic regimes of the same names (DIAGNOSTICS), ours alone."""
     if reference is not None:
         from ecu.controller import Controller
         ctrl = controller or Controller.load(controller_name, build_if_missing=True, progress=progress)
@@ -201,12 +214,14 @@ def bench(controller_name: str = "planar", scenario: str = "nominal", controller
             out[f"{regime}_preempted_solves"] = int(r["preempted"].sum())
             if rival is not None:
                 series[f"acados {regime}"] = rival.take(out, regime)
-        if primed:
-            r = replay(ctrl, steps, REGIMES["cold"], progress=progress, desc="primed (35 ms apart, solved twice)", primed=True)
-            series["primed"] = r["times_ms"]
-            summarise(out, "primed_", r["times_ms"])
+        for regime, how in DIAGNOSTICS.items():
+            if not {"primed": primed, "spun": spun}[regime]:
+                continue
+            r = replay(ctrl, steps, REGIMES["cold"], progress=progress, **how)
+            series[regime] = r["times_ms"]
+            summarise(out, f"{regime}_", r["times_ms"])
             out["max_solution_diff"] = max(out["max_solution_diff"], r["max_solution_diff"])
-            out["primed_preempted_solves"] = int(r["preempted"].sum())
+            out[f"{regime}_preempted_solves"] = int(r["preempted"].sum())
     finally:
         if rival is not None:
             rival.close()
@@ -226,7 +241,7 @@ def format_table(r: dict) -> str:
     for who, prefix in (("project", ""), ("acados", "acados_")):
         if f"{prefix}warm_solve_ms_p50" not in r:
             continue
-        for regime in [*REGIMES, "primed"]:
+        for regime in [*REGIMES, *DIAGNOSTICS]:
             if f"{prefix}{regime}_solve_ms_p50" not in r:
                 continue
             for phase in PHASES:
@@ -234,7 +249,7 @@ def format_table(r: dict) -> str:
                                                                        for s in ("p50", "p99", "max")))
     lines.append("solves preempted (an involuntary context switch inside the timed calls): " + ", ".join(
         f"{who}{regime} {r[f'{prefix}{regime}_preempted_solves']}" for who, prefix in (("", ""), ("acados ", "acados_"))
-        for regime in [*REGIMES, "primed"] if f"{prefix}{regime}_preempted_solves" in r))
+        for regime in [*REGIMES, *DIAGNOSTICS] if f"{prefix}{regime}_preempted_solves" in r))
     if "ratio_warm_p50" in r:
         lines.append("project / acados, whole solve: " + ", ".join(
             f"{regime} p50 {r[f'ratio_{regime}_p50']:.2f} p99 {r[f'ratio_{regime}_p99']:.2f}" for regime in REGIMES))
@@ -249,7 +264,8 @@ def main(args) -> int:
     from tools.acados_bench import RivalError
     try:
         r, series = bench(args.controller, args.scenario, reference=args.reference, save_to=args.save,
-                          against=getattr(args, "against", None), primed=getattr(args, "primed", False))
+                          against=getattr(args, "against", None), primed=getattr(args, "primed", False),
+                          spun=getattr(args, "spun", False))
     except (ScenarioError, ValueError, OSError) as exc:
         print(f"hil solver-bench: {exc}", file=sys.stderr)
         return 2

@@ -102,7 +102,7 @@ def test_real_boxes_in_freshly_generated_c(tmp_path):
     from ecu import layout as L
     lay = L.layout("lin-bicycle")
     idxbx, idxbu = codegen.real_boxes(lay)
-    assert idxbx[0] == list(range(lay.nx)) and idxbx[1] == [0, 6] and idxbx[lay.N] == [0, 6]
+    assert idxbx[0] == list(range(lay.nx)) and idxbx[1] == [L.VX, L.DELTA] and idxbx[lay.N] == [L.VX, L.DELTA]
     assert idxbu[1] == [0, 1] and idxbu[lay.N] == []
     src = codegen.generate_c("lin-bicycle", tmp_path).read_text()
     n = lay.N

@@ -44,6 +44,25 @@ def test_a_primed_replay_solves_each_step_twice_and_still_gives_the_recorded_ste
     assert calls["n"] == 20 and r["max_solution_diff"] < 1e-9
 
 
+def test_a_spun_replay_spends_its_gaps_spinning_not_sleeping(recorded, monkeypatch):
+    """--spun: the gap is spent on the clock (the core never idles), and the steps are still the recorded ones."""
+    import time
+    ctrl, steps = recorded
+
+    def no_sleep(_s):
+        raise AssertionError("a spun gap must not sleep")
+
+    monkeypatch.setattr(time, "sleep", no_sleep)
+    t0 = time.perf_counter()
+    r = solver_bench.replay(ctrl, steps[:5], 0.004, spin=True)
+    assert time.perf_counter() - t0 >= 5 * 0.004
+    assert r["max_solution_diff"] < 1e-9
+    monkeypatch.undo()
+    with pytest.raises(AssertionError, match="must not sleep"):   # and the sleeping regime does sleep
+        monkeypatch.setattr(time, "sleep", no_sleep)
+        solver_bench.replay(ctrl, steps[:1], 0.004)
+
+
 def test_a_solve_the_scheduler_interrupts_is_counted_as_preempted(recorded):
     """Another runnable thread on this CPU while a solve runs: the solve must count as preempted."""
     import os
@@ -107,9 +126,9 @@ def test_a_rival_runs_interleaved_step_by_step_in_alternating_order(recorded):
     order = []
     real_solve_step = solver_bench.solve_step
 
-    def ours(ctrl_, i, step, gap_s, primed=False):
+    def ours(ctrl_, i, step, gap_s, primed=False, spin=False):
         order.append(("ours", i))
-        return real_solve_step(ctrl_, i, step, gap_s, primed)
+        return real_solve_step(ctrl_, i, step, gap_s, primed, spin)
 
     solver_bench.solve_step, saved = ours, solver_bench.solve_step
     try:

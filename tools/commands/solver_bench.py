@@ -15,6 +15,9 @@ def add_subparser(sub):
     p.add_argument("--primed", action="store_true",
                    help="also a diagnostic regime: 35 ms apart, each timed solve right after an untimed one of the "
                         "same step (what of the cold penalty is the caches, what the machine's wake-up)")
+    p.add_argument("--spun", action="store_true",
+                   help="also a diagnostic regime: 35 ms apart, the gap spent spinning instead of sleeping (what of "
+                        "the cold penalty is the idle core itself)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_run)
 
