@@ -110,8 +110,9 @@ def _say(progress: bool, msg: str):
 
 def generate_c(controller: str, out_dir: Path) -> Path:
     """Generate and patch the C source of `controller` into out_dir; returns the .c path. One
-    library, four entry points: prep, qp and cost_gradient (the two phases of an SQP real-time
-    iteration, ecu.ocp.rti_functions) and online (x_0 and p from a snapshot, ecu.online)."""
+    library, five entry points: prep, qp and cost_gradient (the two phases of an SQP real-time
+    iteration, ecu.ocp.rti_functions), online (x_0 and p from a snapshot, ecu.online) and
+    online_x0 (x_0 alone)."""
     import casadi as ca  # build time only
 
     from ecu.ocp import rti_functions
@@ -123,7 +124,9 @@ def generate_c(controller: str, out_dir: Path) -> Path:
     cg.add(prep)
     cg.add(qp)
     cg.add(cost_gradient)
-    cg.add(casadi_function(controller, calibration.load_vehicle(), prebrake_speed_weight(controller, tun)))
+    vx_weight = prebrake_speed_weight(controller, tun)
+    cg.add(casadi_function(controller, calibration.load_vehicle(), vx_weight))
+    cg.add(casadi_function(controller, calibration.load_vehicle(), vx_weight, fname="online_x0", x0_only=True))
     cg.generate(str(out_dir) + os.sep)
     c_file = out_dir / f"{LIB_NAME}.c"
     c_file.write_text(apply_all(c_file.read_text(), real_boxes(L.layout(controller))))

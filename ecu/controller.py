@@ -200,18 +200,18 @@ class Controller:
         return online.online_data(self.name, self.vehicle, self._vx_weight,
                                   online.measurement(st, sc, self._issued_tb), xp=np)
 
-    def _load_inputs(self, state: VehicleState, scenario: ScenarioInfo, with_parameters: bool = True) -> np.ndarray:
-        """The generated `online` function writes x_0 (returned) and p (the preparation's, or
-        with_parameters=False the feedback's own) from the snapshot; non-finite inputs are
-        refused before any C runs."""
+    def _load_inputs(self, state: VehicleState, scenario: ScenarioInfo, parameters: str = "prep") -> np.ndarray:
+        """The generated `online` function writes x_0 (returned) and p from the snapshot:
+        parameters "prep" the preparation's p, "tick" the feedback's own (p_tick), "none" x_0
+        alone (`online_x0`); non-finite inputs are refused before any C runs."""
         c = self._c
         m = online.measurement(state, scenario, self._issued_tb, out=c.meas)
         if not math.isfinite(m.sum()):          # one test each cycle; the field is named on failure only
             check_finite(state, "state")
             check_finite(scenario, "scenario")
             raise ValueError("non-finite input; refusing to solve")
-        if (c.online if with_parameters else c.online_tick)():
-            raise RuntimeError("online() failed")
+        if {"prep": c.online, "tick": c.online_tick, "none": c.online_x0}[parameters]():
+            raise RuntimeError(f"online() failed ({parameters})")
         return c.x0
 
     def _initial_guess(self, x0: np.ndarray) -> np.ndarray:
@@ -291,10 +291,12 @@ class Controller:
 
     def _feedback(self, state: VehicleState, scenario: ScenarioInfo) -> RawSolve:
         c, nx = self._c, self.layout.nx
-        x0 = self._load_inputs(state, scenario, with_parameters=False)
-        if state is not self._grad_inputs[0] or scenario is not self._grad_inputs[1]:
+        if state is self._grad_inputs[0] and scenario is self._grad_inputs[1]:
+            x0 = self._load_inputs(state, scenario, parameters="none")   # c.grad already has this p
+        else:
             # a newer snapshot than the preparation's: its reference in the cost, exactly (the
             # cost is the only place p enters besides the prepared dynamics and constraints)
+            x0 = self._load_inputs(state, scenario, parameters="tick")
             if c.cost_gradient():
                 raise RuntimeError("cost_gradient() failed")
             self._grad_inputs = (state, scenario)

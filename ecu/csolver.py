@@ -121,6 +121,7 @@ class SolverLibrary:
         self.p_tick = np.zeros(lay.np)
         self.online = CFunction(lib, "online", [self.meas], [self.x0, self.p])            # the preparation's x_0 and p
         self.online_tick = CFunction(lib, "online", [self.meas], [self.x0, self.p_tick])  # the feedback's
+        self.online_x0 = CFunction(lib, "online_x0", [self.meas], [self.x0])   # ... on the preparation's snapshot
         self.cost_gradient = CFunction(lib, "cost_gradient", [self.w0, self.p_tick], [self.grad])
         lib.hil_qp_stats.argtypes = [_LLP]
         self._stats = (ctypes.c_longlong * 2)()

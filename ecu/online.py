@@ -153,11 +153,15 @@ class CasadiOps:
         return {"abs": ca.fabs, "arctan": ca.atan, "arctan2": ca.atan2}.get(name) or getattr(ca, name)
 
 
-def casadi_function(controller: str, veh: Vehicle, vx_weight: float, fname: str = "online"):
-    """The CasADi Function fname(m) -> (x0, p) that ecu.codegen generates into C."""
+def casadi_function(controller: str, veh: Vehicle, vx_weight: float, fname: str = "online", x0_only: bool = False):
+    """The CasADi Function fname(m) -> (x0, p) that ecu.codegen generates into C; x0_only: fname(m)
+    -> x0, only the operations x_0 needs (the feedback on the preparation's own snapshot, whose p
+    the prepared QP already holds: no Dugoff step, no references over the horizon)."""
     import casadi as ca  # build time only
     m = ca.SX.sym("m", N_MEAS)
     x0, p = online_data(controller, veh, vx_weight, m, xp=CasadiOps())
     lay = L.layout(controller)
     assert x0.shape == (lay.nx, 1) and p.shape == (lay.np, 1), (x0.shape, p.shape)
+    if x0_only:
+        return ca.Function(fname, [m], [x0], ["m"], ["x0"])
     return ca.Function(fname, [m], [x0, p], ["m"], ["x0", "p"])

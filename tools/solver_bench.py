@@ -99,7 +99,7 @@ def _solve(c, nx: int, i: int, step: Step) -> tuple[dict, int]:
     t0 = perf()
     rc_prep = c.prep()
     t1 = perf()
-    rc_online = c.online_tick()
+    rc_online = c.online_x0()       # the same snapshot as the preparation's: x_0 alone (Controller._feedback)
     np.subtract(c.x0, c.w0[:nx], out=c.dlbx[:nx])
     c.dubx[:nx] = c.dlbx[:nx]
     t2 = perf()
