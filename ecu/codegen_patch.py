@@ -34,7 +34,10 @@ shipping an unpatched solver (tests/ecu/test_codegen_patch.py checks this).
    sparsities are fixed per library, so each call site gets, on its first call, the map
    from each target nonzero to its source nonzero (found by projecting the source's
    indices through the same casadi_project), and from then on is one gather, the same
-   copies and the same multiplications: bit-identical.
+   copies and the same multiplications: bit-identical. The map is kept as int pairs
+   (target, source) of the entries with a source, then the list of those without one
+   (written 0): half the bytes of a casadi_int per target and no branch per entry, which
+   counts most 35 ms after the last solve, when the maps come from memory.
 7. Only the real boxes: CasADi's HPIPM interface boxes every variable of every stage
    (nbx = nx, nbu = nu), an unbounded one with -1e8 <= z <= 1e8, so HPIPM carried 2 x 21
    one-sided box rows per stage of which 12 are real (planar). The boxes are now the
@@ -50,13 +53,23 @@ shipping an unpatched solver (tests/ecu/test_codegen_patch.py checks this).
    QPs, tol <= 0 restores them. Solved tightly, the real-box QP and sqpmethod's all-box
    QP give one step, which tests/ecu/test_rti.py compares to 1e-6; at the working
    tolerance the two IPM paths stop at different points.
+9. The QP function's set-up once: CasADi's generated qp function builds its problem and
+   data structures on every call (casadi_qp_setup, the 18 block tables unpacked, the
+   HPIPM sizes, and ~30 arrays of per-stage pointers carved out of the work vectors by
+   casadi_hpipm_set_work). All of it depends only on the fixed sparsities and on the work
+   vectors, which the caller keeps (ecu.csolver.CFunction), so the structures are now
+   file-scope and set up on the first call, and again only when the work vector is
+   another one. The per-stage pointer arrays move from the caller's res array (restored
+   between calls) to a file-scope table. What still runs per call: the QP's input and
+   output pointers, and the HPIPM options (so hil_qp_set_tol, patch 8, still takes
+   effect at once). Bit-identical.
 """
 
 from __future__ import annotations
 
 import re
 
-PATCH_VERSION = "hil-5"
+PATCH_VERSION = "hil-6"
 
 _MU0 = re.compile(r"^(?P<ind>[ \t]*)p\.hpipm_options\.mu0 = [^;]*;[ \t]*$", re.M)
 _MODE = re.compile(r"^[ \t]*p\.hpipm_options\.mode = (?P<mode>\d+);[ \t]*$", re.M)
@@ -155,26 +168,33 @@ def patch_hpipm_persistent_memory(src: str) -> str:
 
 
 _GATHER_HELPER = """/* hil: gathers for the QP data conversion (ecu/codegen_patch.py, patch 6) */
-static casadi_int* hil_gather_map[{n}];
+static int* hil_gather_map[{n}];    /* (target, source) pairs, then the targets without a source */
+static int hil_gather_copies[{n}], hil_gather_zeros[{n}];
 static int hil_gather(int slot, casadi_real factor, int scale, const casadi_real* x, const casadi_int* sp_x,
                       casadi_real* y, const casadi_int* sp_y, casadi_real* w) {{
   casadi_int i, n = sp_y[2 + sp_y[1]];
-  casadi_int* m = hil_gather_map[slot];
+  int k, *m = hil_gather_map[slot], *z;
   if (!m) {{
     casadi_int nx = sp_x[2 + sp_x[1]];
+    int nc = 0, nz = 0;
     casadi_real* ix = (casadi_real*) malloc((nx ? nx : 1) * sizeof(casadi_real));
     casadi_real* iy = (casadi_real*) malloc((n ? n : 1) * sizeof(casadi_real));
-    m = (casadi_int*) malloc((n ? n : 1) * sizeof(casadi_int));
+    m = (int*) malloc(2 * (n ? n : 1) * sizeof(int));
     if (!ix || !iy || !m) {{ free(ix); free(iy); free(m); return 1; }}
     for (i = 0; i < nx; ++i) ix[i] = (casadi_real) (i + 1);
     casadi_project(ix, sp_x, iy, sp_y, w);   /* the source index of each target nonzero, 0: none */
-    for (i = 0; i < n; ++i) m[i] = (casadi_int) iy[i] - 1;
+    for (i = 0; i < n; ++i) if (iy[i] > 0) {{ m[2 * nc] = (int) i; m[2 * nc + 1] = (int) iy[i] - 1; ++nc; }}
+    for (i = 0; i < n; ++i) if (iy[i] <= 0) m[2 * nc + nz++] = (int) i;
     free(ix);
     free(iy);
     hil_gather_map[slot] = m;
+    hil_gather_copies[slot] = nc;
+    hil_gather_zeros[slot] = nz;
   }}
-  for (i = 0; i < n; ++i) y[i] = m[i] >= 0 ? x[m[i]] : 0;
-  if (scale) for (i = 0; i < n; ++i) y[i] *= factor;
+  z = m + 2 * hil_gather_copies[slot];
+  if (scale) for (k = 0; k < hil_gather_copies[slot]; ++k) y[m[2 * k]] = factor * x[m[2 * k + 1]];
+  else for (k = 0; k < hil_gather_copies[slot]; ++k) y[m[2 * k]] = x[m[2 * k + 1]];
+  for (k = 0; k < hil_gather_zeros[slot]; ++k) y[z[k]] = 0;
   return 0;
 }}
 """
@@ -272,9 +292,55 @@ def patch_tolerance_override(src: str) -> str:
     return head + src[:m.start()] + _TOL_OVERRIDE + src[m.start():] + tail
 
 
+_QP_STRUCTS = ("  struct casadi_hpipm_data d;\n  struct casadi_hpipm_prob p;\n"
+               "  struct casadi_qp_data d_qp;\n  struct casadi_qp_prob p_qp;\n")
+_QP_SETUP_START = "  d_qp.prob = &p_qp;\n"
+_QP_IO = re.compile(r"(?:^  d_qp\.(?:h|g|a|lbx|ubx|lba|uba|x0|lam_x0|lam_a0|f|x|lam_x|lam_a) = (?:arg|res)\[\d+\];\n)+", re.M)
+_QP_N = re.compile(r"^  p\.N = (?P<N>\d+);\n", re.M)
+_QP_OPTIONS_END = re.compile(r"^  p\.inf = [^;]*;\n", re.M)
+_QP_SET_WORK = "  casadi_hpipm_set_work(&d, &arg, &res, &iw, &w);\n"
+_QP_SOLVE_CALL = "  casadi_hpipm_solve(&d, arg, res, iw, w);\n"
+_QP_SET_WORK_NOOP = "    casadi_int** iw, casadi_real** w) {\n  (void)d; (void)arg; (void)res; (void)iw; (void)w;\n}\n"
+_SET_WORK_FN = "void casadi_hpipm_set_work(struct casadi_hpipm_data* d, const casadi_real*** arg, casadi_real*** res,"
+_SET_WORK_CARVE = re.compile(r"\*res \+= p->N ?(?:\+ ?1)?;")
+
+
+def patch_qp_setup_once(src: str) -> str:
+    """Patch 9: the QP function's problem and data structures set up on its first call only."""
+    s0 = _one(_QP_STRUCTS, src, "QP set-up once")
+    end = src.find("\n}\n", s0)
+    body = src[s0:end]
+    io = _one(_QP_IO, body, "QP set-up once")
+    n = _one(_QP_N, body, "QP set-up once")
+    opt_end = _one(_QP_OPTIONS_END, body, "QP set-up once")
+    for anchor in (_QP_SETUP_START, _QP_SET_WORK, _QP_SOLVE_CALL):
+        _one(anchor, body, "QP set-up once")
+    if not body.index(_QP_SETUP_START) < io.start() < n.start() < opt_end.start() < body.index(_QP_SET_WORK):
+        raise PatchError("QP set-up once: the set-up, the options and set_work are not in the expected order")
+    _one(_QP_SET_WORK_NOOP, src, "QP set-up once")   # it must not advance the pointers it is given (it runs once)
+    carved = len(_SET_WORK_CARVE.findall(src[_one(_SET_WORK_FN, src, "QP set-up once"):]
+                                         .split("\n}\n", 1)[0]))
+    if not carved:
+        raise PatchError("QP set-up once: casadi_hpipm_set_work carves no pointer arrays out of res")
+    table = carved * (int(n.group("N")) + 1)        # each an array of N or N+1 pointers
+    head = ("  /* hil: set up once per work vector (ecu/codegen_patch.py, patch 9) */\n"
+            + _QP_STRUCTS.replace("  struct", "  static struct")
+            + f"  static casadi_real* hil_qp_ptrs[{table}];\n  static casadi_real* hil_qp_setup_w = 0;\n"
+            "  int hil_qp_setup = w != hil_qp_setup_w;\n  if (hil_qp_setup) {\n")
+    body = body.replace(io.group(0), "")                        # the QP's data pointers: per call, below
+    body = body.replace(_QP_STRUCTS, head, 1)
+    body = _QP_N.sub(lambda m: m.group(0) + "  }\n", body, count=1)            # the options: every call
+    body = _QP_OPTIONS_END.sub(lambda m: "  if (hil_qp_setup) {\n" + m.group(0), body, count=1)
+    body = body.replace(_QP_SET_WORK,
+                        "  { casadi_real** r = hil_qp_ptrs; casadi_int* iw1 = iw; casadi_real* w1 = w;\n"
+                        "    casadi_hpipm_set_work(&d, &arg, &r, &iw1, &w1); }\n"
+                        "  hil_qp_setup_w = w;\n  }\n" + io.group(0))
+    return src[:s0] + body + src[end:]
+
+
 def apply_all(src: str, boxes: tuple | None = None) -> str:
     """All patches; `boxes` = (idxbx, idxbu) per stage for patch 7 (None: CasADi's all-boxes QP)."""
     src = patch_hpipm_persistent_memory(patch_hpipm_arg_defaults(src))
     if boxes is not None:
         src = patch_real_boxes(src, *boxes)
-    return patch_tolerance_override(patch_qp_stats(patch_gathers(src)))
+    return patch_qp_setup_once(patch_tolerance_override(patch_qp_stats(patch_gathers(src))))

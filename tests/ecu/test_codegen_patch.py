@@ -120,3 +120,54 @@ def test_real_boxes_refuses_unordered_indices_and_missing_anchors():
         patch_real_boxes("int main(void) {\n}\n", [[0]], [[]])
     with pytest.raises(PatchError, match="tolerance override"):
         patch_tolerance_override("  p.infinity = 1;\n")
+
+
+def test_qp_setup_runs_once_in_freshly_generated_c(tmp_path):
+    """Patch 9: the qp function's structures are file-scope and set up under a guard, the HPIPM
+    options (and patch 8's override) outside it, the per-stage pointer tables out of res."""
+    pytest.importorskip("casadi")
+    src = codegen.generate_c("lin-bicycle", tmp_path).read_text()
+    start = src.index("/* hil: set up once per work vector")
+    body = src[start:src.index("\n}\n", start)]
+    assert "  static struct casadi_hpipm_data d;\n" in body and "  static struct casadi_qp_prob p_qp;\n" in body
+    first, second = body.index("  if (hil_qp_setup) {\n"), body.rindex("  if (hil_qp_setup) {\n")
+    options = body.index("d_ocp_qp_ipm_arg_set_default(")
+    assert first < body.index("  casadi_qp_setup(&p_qp);") < options < body.index("if (hil_tol > 0)") < second
+    assert body.index("  }\n", first) < options                        # the options are set on every call
+    assert "casadi_hpipm_set_work(&d, &arg, &r, &iw1, &w1);" in body and "&res, &iw, &w);\n  casadi_hpipm_solve" not in body
+    assert body.index("  d_qp.h = arg[0];") > body.index("hil_qp_setup_w = w;")   # the QP's data: per call
+    assert re.search(r"static casadi_real\* hil_qp_ptrs\[(\d+)\];", body).group(1) == str(30 * (30 + 1))
+
+
+def test_qp_setup_patch_refuses_an_unknown_shape():
+    from ecu.codegen_patch import patch_qp_setup_once
+    with pytest.raises(PatchError, match="QP set-up once"):
+        patch_qp_setup_once("static int casadi_f5(void) {\n  return 0;\n}\n")
+
+
+def test_two_work_vectors_on_one_qp_function_give_the_same_steps(controllers):
+    """Patch 9 keeps one set-up per library and redoes it when another work vector comes: two
+    bindings of the qp function (two work vectors), alternated, each give the step the other
+    gives, bit for bit, and the first binding's work vector wiped between calls changes nothing
+    for the second."""
+    import numpy as np
+    from ecu_cases import scenario, state
+
+    from ecu.csolver import CFunction
+    ctrl = controllers["planar"]
+    c = ctrl._c
+    ctrl.reset()
+    ctrl.prepare(state(), scenario())
+    dw2, cost2, lam_a2, lam_x2 = (np.zeros_like(b) for b in (c.dw, c.cost, c.lam_a, c.lam_x))
+    other = CFunction(c.lib, "qp", [c.h, c.grad, c.a, c.lba, c.uba, c.dlbx, c.dubx, *c._qp_zeros, None, None],
+                      [dw2, cost2, lam_a2, lam_x2])
+    steps = []
+    for fn, out in ((c.qp, c.dw), (other, dw2), (c.qp, c.dw), (other, dw2)):
+        out[:] = np.nan
+        if fn is other:
+            c.qp._w[:] = np.nan
+        assert fn() == 0
+        steps.append(out.copy())
+    assert np.isfinite(steps[0]).all() and np.max(np.abs(steps[0])) > 0
+    for s in steps[1:]:
+        np.testing.assert_array_equal(s, steps[0])
