@@ -63,13 +63,17 @@ shipping an unpatched solver (tests/ecu/test_codegen_patch.py checks this).
    between calls) to a file-scope table. What still runs per call: the QP's input and
    output pointers, and the HPIPM options (so hil_qp_set_tol, patch 8, still takes
    effect at once). Bit-identical.
+10. The QP's own clock: casadi_hpipm_solve reads CLOCK_MONOTONIC three times, so the
+   exported hil_qp_phase_times() gives the last QP's data conversion in (the gathers, the
+   box compaction and HPIPM's set_all packing), the IPM itself and the conversion out, in
+   ms (hil solver-bench splits its qp phase with it). Three clock reads, ~0.1 us.
 """
 
 from __future__ import annotations
 
 import re
 
-PATCH_VERSION = "hil-6"
+PATCH_VERSION = "hil-7"
 
 _MU0 = re.compile(r"^(?P<ind>[ \t]*)p\.hpipm_options\.mu0 = [^;]*;[ \t]*$", re.M)
 _MODE = re.compile(r"^[ \t]*p\.hpipm_options\.mode = (?P<mode>\d+);[ \t]*$", re.M)
@@ -338,9 +342,39 @@ def patch_qp_setup_once(src: str) -> str:
     return src[:s0] + body + src[end:]
 
 
+_HPIPM_LOCALS = "    casadi_int k, i, j, n_row, offset;\n"
+_IPM_CALL = "\t  d_ocp_qp_ipm_solve(&qp, &qp_sol, &myarg, &workspace);\n"
+_QP_OUT_END = "    if (d_qp->f) d_qp->f[0] = f;\n"
+_CLOCK = """/* hil: the QP's own clock (ecu/codegen_patch.py, patch 10) */
+#include <time.h>
+static double hil_qp_ms[3];      /* conversion in, IPM, conversion out of the last QP [ms] */
+static double hil_clock_ms(void) {
+  struct timespec t;
+  clock_gettime(CLOCK_MONOTONIC, &t);
+  return t.tv_sec * 1e3 + t.tv_nsec * 1e-6;
+}
+void hil_qp_phase_times(double* out) { out[0] = hil_qp_ms[0]; out[1] = hil_qp_ms[1]; out[2] = hil_qp_ms[2]; }
+"""
+
+
+def patch_qp_clock(src: str) -> str:
+    """Patch 10: the last QP's conversion in, IPM and conversion out times, for hil_qp_phase_times()."""
+    start = _one(_HPIPM_FN, src, "QP clock")
+    end = src.find("\n}\n", start)
+    body = src[start:end]
+    for anchor in (_IPM_CALL, _QP_OUT_END):
+        _one(anchor, body, "QP clock")
+    head = _one(_HPIPM_LOCALS, body, "QP clock") + len(_HPIPM_LOCALS)
+    body = (body[:head] + "    double hil_t0 = hil_clock_ms(), hil_t1, hil_t2;\n" + body[head:])
+    body = body.replace(_IPM_CALL, "    hil_t1 = hil_clock_ms();\n" + _IPM_CALL + "    hil_t2 = hil_clock_ms();\n")
+    body = body.replace(_QP_OUT_END, _QP_OUT_END + "    hil_qp_ms[0] = hil_t1 - hil_t0; hil_qp_ms[1] = hil_t2 - hil_t1;"
+                        " hil_qp_ms[2] = hil_clock_ms() - hil_t2;\n")
+    return src[:start] + _CLOCK + body + src[end:]
+
+
 def apply_all(src: str, boxes: tuple | None = None) -> str:
     """All patches; `boxes` = (idxbx, idxbu) per stage for patch 7 (None: CasADi's all-boxes QP)."""
     src = patch_hpipm_persistent_memory(patch_hpipm_arg_defaults(src))
     if boxes is not None:
         src = patch_real_boxes(src, *boxes)
-    return patch_qp_setup_once(patch_tolerance_override(patch_qp_stats(patch_gathers(src))))
+    return patch_qp_clock(patch_qp_setup_once(patch_tolerance_override(patch_qp_stats(patch_gathers(src)))))

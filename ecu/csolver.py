@@ -126,6 +126,13 @@ class SolverLibrary:
         lib.hil_qp_stats.argtypes = [_LLP]
         self._stats = (ctypes.c_longlong * 2)()
         lib.hil_qp_set_tol.argtypes = [ctypes.c_double, ctypes.c_int]
+        lib.hil_qp_phase_times.argtypes = [_DP]
+        self.qp_phase_ms = np.zeros(3)        # the last QP: conversion in, IPM, conversion out [ms]
+
+    def read_qp_phase_times(self) -> np.ndarray:
+        """The last QP's own clock (ecu/codegen_patch.py patch 10) into qp_phase_ms."""
+        self.lib.hil_qp_phase_times(self.qp_phase_ms.ctypes.data_as(_DP))
+        return self.qp_phase_ms
 
     def set_qp_tolerance(self, tol: float = 0.0, iter_max: int = 0) -> None:
         """Tests only: HPIPM's four residual tolerances and iteration cap for the following QPs

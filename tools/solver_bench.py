@@ -10,7 +10,10 @@
    between and evict the solver's code and data). Each solve is timed by phase:
      prep      `prep`: linearisation, cost Hessian and gradient, constraint rows (before the tick)
      feedback  `online` for the tick's x_0, the x_0 bounds, and `qp` (after the tick)
-     qp        `qp` alone (HPIPM)
+     qp        `qp` alone: the QP function, split by its own clock (ecu/codegen_patch.py patch 10) into
+       qp_in     the data conversion into HPIPM (gathers, box compaction, HPIPM's packing)
+       ipm       HPIPM's interior-point iterations
+       qp_out    the conversion of the solution back
      solve     prep + feedback
    and its step is compared with the recorded one (max |dw - dw_recorded|): a faster solver
    must give the same solutions.
@@ -47,6 +50,7 @@ import numpy as np  # noqa: E402
 from dbc import limits  # noqa: E402
 
 PHASES = ("solve", "prep", "feedback", "qp")
+QP_SPLIT = ("qp_in", "ipm", "qp_out")    # inside qp, ours only (the module docstring)
 REGIMES = {"warm": 0.0, "cold": limits.ECU_CYCLE_S}   # sleep between solves [s]
 DIAGNOSTICS = {"primed": dict(primed=True, desc="primed (35 ms apart, solved twice)"),    # 35 ms apart, and ...
                "spun": dict(spin=True, desc="spun (35 ms apart, spinning)")}              # (module docstring, 3 and 4)
@@ -108,8 +112,9 @@ def _solve(c, nx: int, i: int, step: Step) -> tuple[dict, int]:
     preempted = involuntary_switches() != switches
     if rc_prep or rc_online:
         raise RuntimeError(f"step {i}: prep rc {rc_prep}, online rc {rc_online}")
+    qp_in, ipm, qp_out = c.read_qp_phase_times()
     times = {"prep": (t1 - t0) * 1e3, "qp": (t3 - t2) * 1e3, "feedback": (t3 - t1) * 1e3, "solve": (t3 - t0) * 1e3,
-             "preempted": preempted}
+             "qp_in": qp_in, "ipm": ipm, "qp_out": qp_out, "preempted": preempted}
     return times, rc_qp
 
 
@@ -137,7 +142,7 @@ def replay(ctrl, steps: list[Step], gap_s: float, other=None, progress: bool = F
     """Solve every recorded step again; per-phase times [ms], QP iterations, solution error.
     `other(i, gap_s)`, if given, is another solver's step i, run interleaved with ours (the
     order alternating step by step), so that both meet the same load."""
-    times = {phase: np.empty(len(steps)) for phase in PHASES}
+    times = {phase: np.empty(len(steps)) for phase in PHASES + QP_SPLIT}
     qp_iterations = np.empty(len(steps), dtype=int)
     preempted = np.zeros(len(steps), dtype=bool)
     max_diff = 0.0
@@ -148,7 +153,7 @@ def replay(ctrl, steps: list[Step], gap_s: float, other=None, progress: bool = F
         t, qp_iterations[i], diff = solve_step(ctrl, i, step, gap_s, primed, spin)
         if other is not None and i % 2 == 1:
             other(i, gap_s)
-        for phase in PHASES:
+        for phase in times:
             times[phase][i] = t[phase]
         preempted[i] = t["preempted"]
         max_diff = max(max_diff, diff)
@@ -156,8 +161,8 @@ def replay(ctrl, steps: list[Step], gap_s: float, other=None, progress: bool = F
 
 
 def summarise(out: dict, prefix: str, times: dict) -> None:
-    """p50, p99 and max of each phase into out[f'{prefix}{phase}_ms_{stat}']."""
-    for phase in PHASES:
+    """p50, p99 and max of each phase in `times` into out[f'{prefix}{phase}_ms_{stat}']."""
+    for phase in (p for p in PHASES + QP_SPLIT if p in times):
         t = times[phase]
         for stat, value in (("p50", np.percentile(t, 50)), ("p99", np.percentile(t, 99)), ("max", t.max())):
             out[f"{prefix}{phase}_ms_{stat}"] = round(float(value), 4)
@@ -244,9 +249,10 @@ def format_table(r: dict) -> str:
         for regime in [*REGIMES, *DIAGNOSTICS]:
             if f"{prefix}{regime}_solve_ms_p50" not in r:
                 continue
-            for phase in PHASES:
-                lines.append(f"{who:<8}{regime:<8}{phase:<10}" + "".join(f"{r[f'{prefix}{regime}_{phase}_ms_{s}']:>9.3f}"
-                                                                       for s in ("p50", "p99", "max")))
+            for phase in (p for p in PHASES + QP_SPLIT if f"{prefix}{regime}_{p}_ms_p50" in r):
+                name = phase if phase in PHASES else f" {phase}"        # the qp split, indented
+                lines.append(f"{who:<8}{regime:<8}{name:<10}" + "".join(f"{r[f'{prefix}{regime}_{phase}_ms_{s}']:>9.3f}"
+                                                                      for s in ("p50", "p99", "max")))
     lines.append("solves preempted (an involuntary context switch inside the timed calls): " + ", ".join(
         f"{who}{regime} {r[f'{prefix}{regime}_preempted_solves']}" for who, prefix in (("", ""), ("acados ", "acados_"))
         for regime in [*REGIMES, *DIAGNOSTICS] if f"{prefix}{regime}_preempted_solves" in r))

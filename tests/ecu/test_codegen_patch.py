@@ -171,3 +171,19 @@ def test_two_work_vectors_on_one_qp_function_give_the_same_steps(controllers):
     assert np.isfinite(steps[0]).all() and np.max(np.abs(steps[0])) > 0
     for s in steps[1:]:
         np.testing.assert_array_equal(s, steps[0])
+
+
+def test_qp_clock_in_freshly_generated_c(tmp_path):
+    """Patch 10: three clock reads in casadi_hpipm_solve, around the IPM call, and the export."""
+    pytest.importorskip("casadi")
+    src = codegen.generate_c("lin-bicycle", tmp_path).read_text()
+    body = _hpipm_solve_body(src)
+    t1, ipm, t2 = (body.index(k) for k in ("hil_t1 = hil_clock_ms();", "d_ocp_qp_ipm_solve(", "hil_t2 = hil_clock_ms();"))
+    assert body.index("double hil_t0 = hil_clock_ms()") < t1 < ipm < t2 < body.index("hil_qp_ms[2] = hil_clock_ms() - hil_t2;")
+    assert "void hil_qp_phase_times(double* out)" in src
+
+
+def test_qp_clock_patch_refuses_an_unknown_shape():
+    from ecu.codegen_patch import _HPIPM_FN, patch_qp_clock
+    with pytest.raises(PatchError, match="QP clock"):
+        patch_qp_clock(_HPIPM_FN + "    casadi_int k, i, j, n_row, offset;\n  x = 1;\n}\n")

@@ -24,6 +24,9 @@ def test_replay_reproduces_the_recorded_steps_in_both_regimes(recorded):
         t = r["times_ms"]
         assert np.all(t["solve"] >= t["prep"]) and np.all(t["feedback"] >= t["qp"]) and np.all(t["qp"] > 0)
         assert np.allclose(t["solve"], t["prep"] + t["feedback"])
+        inside = t["qp_in"] + t["ipm"] + t["qp_out"]      # the QP's own clock, inside the timed call
+        assert np.all(t["qp_in"] > 0) and np.all(t["ipm"] > 0) and np.all(t["qp_out"] > 0)
+        assert np.all(inside <= t["qp"]) and np.median(inside / t["qp"]) > 0.5
 
 
 def test_a_primed_replay_solves_each_step_twice_and_still_gives_the_recorded_steps(recorded):
