@@ -125,6 +125,9 @@ def check_finite(obj, name: str):
                 raise ValueError(f"{name}.{f.name}{idx} is not finite ({e!r}); refusing to solve")
 
 
+_ONLINE_FUNCTIONS = {"prep": "online", "tick": "online_tick", "none": "online_x0"}   # Controller._load_inputs
+
+
 class Controller:
     """One NMPC (planar, nl-bicycle or lin-bicycle) with its warm start and last feasible plan."""
 
@@ -210,8 +213,8 @@ class Controller:
             check_finite(state, "state")
             check_finite(scenario, "scenario")
             raise ValueError("non-finite input; refusing to solve")
-        if {"prep": c.online, "tick": c.online_tick, "none": c.online_x0}[parameters]():
-            raise RuntimeError(f"online() failed ({parameters})")
+        if getattr(c, _ONLINE_FUNCTIONS[parameters])():
+            raise RuntimeError(f"{_ONLINE_FUNCTIONS[parameters]}() failed")
         return c.x0
 
     def _initial_guess(self, x0: np.ndarray) -> np.ndarray:

@@ -9,7 +9,7 @@
    caches) and with 35 ms of sleep between solves (as in the ECU, where other processes run in
    between and evict the solver's code and data). Each solve is timed by phase:
      prep      `prep`: linearisation, cost Hessian and gradient, constraint rows (before the tick)
-     feedback  `online` for the tick's x_0, the x_0 bounds, and `qp` (after the tick)
+     feedback  `online_x0` for the tick's x_0 (the preparation's snapshot), the x_0 bounds, and `qp` (after the tick)
      qp        `qp` alone: the QP function, split by its own clock (ecu/codegen_patch.py patch 10) into
        qp_in     the data conversion into HPIPM (gathers, box compaction, HPIPM's packing)
        ipm       HPIPM's interior-point iterations
