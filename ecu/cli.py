@@ -52,6 +52,9 @@ def build_parser():
                         "arrives by the tick (0: off; at most the prefetch lead)")
     p.add_argument("--rt-priority", type=int, default=RT_PRIORITY_ECU, help="SCHED_FIFO priority where permitted (0: do not ask)")
     p.add_argument("--cpu", type=int, action="append", default=None, help="pin to this CPU (repeatable)")
+    p.add_argument("--idle-poll", action="store_true",
+                   help="keep the ECU's CPUs from halting between cycles: one SCHED_IDLE spinner per CPU, which "
+                        "any other task preempts (the user-space idle=poll; costs those CPUs' idle time)")
     g = p.add_argument_group("fault injection (test hooks on the real path)")
     g.add_argument("--first-cycle", type=int, default=0, metavar="N",
                    help="bus cycle number of the first cycle (wrap tests: just below 65536)")
@@ -106,7 +109,7 @@ def _run(args) -> int:
     print(f"ecu: {args.controller} on {args.bus} ({'lockstep' if args.lockstep else 'real time, 35 ms'})",
           file=sys.stderr, flush=True)
     try:
-        summary = runtime.run(rt_priority=args.rt_priority, cpus=args.cpu)
+        summary = runtime.run(rt_priority=args.rt_priority, cpus=args.cpu, idle_poll=args.idle_poll)
     finally:
         bus.shutdown()
     emit_summary(summary, args.summary)

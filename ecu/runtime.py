@@ -41,6 +41,7 @@ import numpy as np
 
 from dbc import integrity, messages, realtime
 from dbc.codec import Packer
+from dbc.idle_poll import IdlePoller
 from dbc.limits import BRAKE_REMEET_GAP_NM, ECU_CYCLE_S, GATE_BRAKE_RELEASE_NMPS
 from dbc.messages import BusSolverStatus, EcuMode
 from dbc.realtime import RT_PRIORITY_ECU
@@ -328,16 +329,24 @@ class EcuRuntime:
         if k % RSS_EVERY_CYCLES == 0 and len(self.rss) < MODE_CHANGES_KEPT:
             self.rss.append(realtime.rss_bytes())
 
-    def run(self, rt_priority=RT_PRIORITY_ECU, cpus=None) -> dict:
+    def run(self, rt_priority=RT_PRIORITY_ECU, cpus=None, idle_poll=False) -> dict:
+        """The cycle until a stop; idle_poll: keep the ECU's CPUs (`cpus`, or all it may use) from
+        halting between cycles (dbc.idle_poll). The pollers start before SCHED_FIFO is taken, so
+        that their start-up runs under SCHED_OTHER, not at the ECU's priority."""
         self.warm_up_solve_ms = round(self.controller.warm_up() * 1e3, 3)   # before the first cycle
+        poller = IdlePoller(cpus) if idle_poll else None
+        poll_note = poller.start() if poller else "off"
         self.inputs.start()
         self.rt_notes = realtime.apply_ecu(rt_priority if not self.lockstep else None, cpus)
+        self.rt_notes["idle_poll"] = poll_note
         realtime.freeze_gc()
         self.rss.append(realtime.rss_bytes())
         t_wall, t_cpu = time.monotonic(), time.process_time()
         try:
             self.runner.run()
         finally:
+            if poller:
+                poller.stop()
             self.worker.stop()
             self.inputs.stop()
             gc.enable()

@@ -26,6 +26,12 @@
    regime it shows what of the cold penalty is the machine's idle itself: on a VM the host runs
    others on the core while the guest sleeps, and the solve after it pays for that. A diagnostic
    too: the ECU sleeps between cycles (ecu/scheduler.py), it does not hold a core.
+5. With --polled, a fifth: 35 ms apart, slept, on one CPU that the idle poller of `ecu run
+   --idle-poll` keeps from halting (dbc/idle_poll.py: a SCHED_IDLE spinner, which the solve
+   preempts at once). The bench is pinned to that CPU for it, as the ECU's SCHED_FIFO threads stay
+   on theirs: a SCHED_OTHER thread woken next to pollers is placed on any CPU that runs only one,
+   and a solve on another core than the last meets cold caches again. It is the cold regime of an
+   ECU that keeps its CPUs from halting.
 
 Only the C calls are timed (time.perf_counter around each foreign call, as the ECU does).
 On a shared machine a solve the scheduler interrupts takes a time slice of someone else's
@@ -36,6 +42,7 @@ apart from the load it met.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import resource
@@ -48,12 +55,14 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 from dbc import limits  # noqa: E402
+from dbc.idle_poll import IdlePoller  # noqa: E402
 
 PHASES = ("solve", "prep", "feedback", "qp")
 QP_SPLIT = ("qp_in", "ipm", "qp_out")    # inside qp, ours only (the module docstring)
 REGIMES = {"warm": 0.0, "cold": limits.ECU_CYCLE_S}   # sleep between solves [s]
 DIAGNOSTICS = {"primed": dict(primed=True, desc="primed (35 ms apart, solved twice)"),    # 35 ms apart, and ...
-               "spun": dict(spin=True, desc="spun (35 ms apart, spinning)")}              # (module docstring, 3 and 4)
+               "spun": dict(spin=True, desc="spun (35 ms apart, spinning)"),             # (module docstring, 3-5)
+               "polled": dict(desc="polled (35 ms apart, idle pollers on)")}
 
 
 @dataclass
@@ -186,11 +195,11 @@ def load(path, ctrl) -> list[Step]:
 
 def bench(controller_name: str = "planar", scenario: str = "nominal", controller=None, progress: bool = True,
           reference=None, save_to=None, max_steps: int | None = None, against: str | None = None,
-          primed: bool = False, spun: bool = False) -> tuple[dict, dict]:
+          primed: bool = False, spun: bool = False, polled: bool = False) -> tuple[dict, dict]:
     """Record once (or load `reference`), replay in both regimes; the figures as a flat dict
     (see module docstring) and the per-solve times per regime. against="acados": the same
     OCP built with acados (tools/acados_bench.py) replayed interleaved, with the ratios.
-    primed / spun: the diagnostic regimes of the same names (DIAGNOSTICS), ours alone."""
+    primed / spun / polled: the diagnostic regimes of the same names (DIAGNOSTICS), ours alone."""
     if reference is not None:
         from ecu.controller import Controller
         ctrl = controller or Controller.load(controller_name, build_if_missing=True, progress=progress)
@@ -220,9 +229,10 @@ def bench(controller_name: str = "planar", scenario: str = "nominal", controller
             if rival is not None:
                 series[f"acados {regime}"] = rival.take(out, regime)
         for regime, how in DIAGNOSTICS.items():
-            if not {"primed": primed, "spun": spun}[regime]:
+            if not {"primed": primed, "spun": spun, "polled": polled}[regime]:
                 continue
-            r = replay(ctrl, steps, REGIMES["cold"], progress=progress, **how)
+            with _polled_cpu() if regime == "polled" else contextlib.nullcontext():
+                r = replay(ctrl, steps, REGIMES["cold"], progress=progress, **how)
             series[regime] = r["times_ms"]
             summarise(out, f"{regime}_", r["times_ms"])
             out["max_solution_diff"] = max(out["max_solution_diff"], r["max_solution_diff"])
@@ -231,6 +241,19 @@ def bench(controller_name: str = "planar", scenario: str = "nominal", controller
         if rival is not None:
             rival.close()
     return out, series
+
+
+@contextlib.contextmanager
+def _polled_cpu():
+    """This process pinned to one of its CPUs, an idle poller on that CPU (module docstring, 5)."""
+    cpus = os.sched_getaffinity(0)
+    cpu = min(cpus)
+    os.sched_setaffinity(0, {cpu})
+    try:
+        with IdlePoller([cpu]):
+            yield cpu
+    finally:
+        os.sched_setaffinity(0, cpus)
 
 
 def plot(series: dict, path) -> str:
@@ -271,7 +294,7 @@ def main(args) -> int:
     try:
         r, series = bench(args.controller, args.scenario, reference=args.reference, save_to=args.save,
                           against=getattr(args, "against", None), primed=getattr(args, "primed", False),
-                          spun=getattr(args, "spun", False))
+                          spun=getattr(args, "spun", False), polled=getattr(args, "polled", False))
     except (ScenarioError, ValueError, OSError) as exc:
         print(f"hil solver-bench: {exc}", file=sys.stderr)
         return 2

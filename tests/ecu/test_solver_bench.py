@@ -141,3 +141,16 @@ def test_a_rival_runs_interleaved_step_by_step_in_alternating_order(recorded):
     assert order == [("other", 0, 0.0), ("ours", 0), ("ours", 1), ("other", 1, 0.0),
                      ("other", 2, 0.0), ("ours", 2), ("ours", 3), ("other", 3, 0.0)]
     assert r["max_solution_diff"] < 1e-9
+
+
+def test_the_polled_regime_pins_the_bench_next_to_its_poller_and_restores_the_affinity():
+    import os
+
+    from dbc.idle_poll import running_pollers
+    before = os.sched_getaffinity(0)
+    with solver_bench._polled_cpu() as cpu:
+        assert os.sched_getaffinity(0) == {cpu}
+        pollers = running_pollers()
+        assert len(pollers) == 1 and os.sched_getaffinity(pollers[0]) == {cpu}
+        assert os.sched_getscheduler(pollers[0]) == os.SCHED_IDLE
+    assert os.sched_getaffinity(0) == before

@@ -125,3 +125,14 @@ def test_a_fault_tail_after_the_plant_has_stopped_is_counted_apart_from_the_stat
     assert result["tail_cycles"] >= 5 and result["tail_fault_cycles"] >= 3, result["timing"]
     assert "FAULT" not in result["timing"]["mode_counts"]           # the run's statistics stop at the plant's end
     assert result["input_age_ms_p99"] < 35.0 and result["latency_ms_p99"] < 35.0
+
+
+def test_an_ecu_with_idle_poll_reports_its_pollers_and_leaves_none_behind(tmp_path):
+    from dbc.idle_poll import running_pollers
+    assert running_pollers() == []
+    scenario = _short_scenario(tmp_path, "poll", duration_s=1.5)
+    run = run_session("loopback", scenario, "planar", tmp_path / "run", lockstep=True, truth=False,
+                      ecu_args=["--idle-poll"])
+    assert run["ecu"]["stop_reason"] is None and run["ecu"]["fault_cycles"] == 0
+    assert run["ecu"]["rt"]["idle_poll"].startswith("SCHED_IDLE pollers on cpu")
+    assert running_pollers() == []

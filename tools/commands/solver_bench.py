@@ -18,6 +18,9 @@ def add_subparser(sub):
     p.add_argument("--spun", action="store_true",
                    help="also a diagnostic regime: 35 ms apart, the gap spent spinning instead of sleeping (what of "
                         "the cold penalty is the idle core itself)")
+    p.add_argument("--polled", action="store_true",
+                   help="also 35 ms apart with the idle pollers of `ecu run --idle-poll` on every CPU (the cold "
+                        "regime of an ECU that keeps its CPUs from halting)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_run)
 
