@@ -125,9 +125,6 @@ def check_finite(obj, name: str):
                 raise ValueError(f"{name}.{f.name}{idx} is not finite ({e!r}); refusing to solve")
 
 
-_ONLINE_FUNCTIONS = {"prep": "online", "tick": "online_tick", "none": "online_x0"}   # Controller._load_inputs
-
-
 class Controller:
     """One NMPC (planar, nl-bicycle or lin-bicycle) with its warm start and last feasible plan."""
 
@@ -203,18 +200,19 @@ class Controller:
         return online.online_data(self.name, self.vehicle, self._vx_weight,
                                   online.measurement(st, sc, self._issued_tb), xp=np)
 
-    def _load_inputs(self, state: VehicleState, scenario: ScenarioInfo, parameters: str = "prep") -> np.ndarray:
-        """The generated `online` function writes x_0 (returned) and p from the snapshot:
-        parameters "prep" the preparation's p, "tick" the feedback's own (p_tick), "none" x_0
-        alone (`online_x0`); non-finite inputs are refused before any C runs."""
+    def _load_inputs(self, state: VehicleState, scenario: ScenarioInfo, online_fn=None) -> np.ndarray:
+        """A generated online function writes x_0 (returned) and p from the snapshot: `online_fn`
+        c.online (the default: the preparation's p), c.online_tick (the feedback's own p_tick) or
+        c.online_x0 (x_0 alone); non-finite inputs are refused before any C runs."""
         c = self._c
         m = online.measurement(state, scenario, self._issued_tb, out=c.meas)
         if not math.isfinite(m.sum()):          # one test each cycle; the field is named on failure only
             check_finite(state, "state")
             check_finite(scenario, "scenario")
             raise ValueError("non-finite input; refusing to solve")
-        if getattr(c, _ONLINE_FUNCTIONS[parameters])():
-            raise RuntimeError(f"{_ONLINE_FUNCTIONS[parameters]}() failed")
+        online_fn = online_fn or c.online
+        if online_fn():
+            raise RuntimeError(f"{online_fn.name}() failed")
         return c.x0
 
     def _initial_guess(self, x0: np.ndarray) -> np.ndarray:
@@ -295,11 +293,11 @@ class Controller:
     def _feedback(self, state: VehicleState, scenario: ScenarioInfo) -> RawSolve:
         c, nx = self._c, self.layout.nx
         if state is self._grad_inputs[0] and scenario is self._grad_inputs[1]:
-            x0 = self._load_inputs(state, scenario, parameters="none")   # c.grad already has this p
+            x0 = self._load_inputs(state, scenario, c.online_x0)   # c.grad already has this p
         else:
             # a newer snapshot than the preparation's: its reference in the cost, exactly (the
             # cost is the only place p enters besides the prepared dynamics and constraints)
-            x0 = self._load_inputs(state, scenario, parameters="tick")
+            x0 = self._load_inputs(state, scenario, c.online_tick)
             if c.cost_gradient():
                 raise RuntimeError("cost_gradient() failed")
             self._grad_inputs = (state, scenario)

@@ -60,9 +60,10 @@ from dbc.idle_poll import IdlePoller  # noqa: E402
 PHASES = ("solve", "prep", "feedback", "qp")
 QP_SPLIT = ("qp_in", "ipm", "qp_out")    # inside qp, ours only (the module docstring)
 REGIMES = {"warm": 0.0, "cold": limits.ECU_CYCLE_S}   # sleep between solves [s]
-DIAGNOSTICS = {"primed": dict(primed=True, desc="primed (35 ms apart, solved twice)"),    # 35 ms apart, and ...
-               "spun": dict(spin=True, desc="spun (35 ms apart, spinning)"),             # (module docstring, 3-5)
-               "polled": dict(desc="polled (35 ms apart, idle pollers on)")}
+# the diagnostic regimes, all 35 ms apart (module docstring, 3-5): replay's arguments, and what runs around it
+DIAGNOSTICS = {"primed": (dict(primed=True, desc="primed (35 ms apart, solved twice)"), contextlib.nullcontext),
+               "spun": (dict(spin=True, desc="spun (35 ms apart, spinning)"), contextlib.nullcontext),
+               "polled": (dict(desc="polled (35 ms apart, next to an idle poller)"), lambda: _polled_cpu())}
 
 
 @dataclass
@@ -195,11 +196,11 @@ def load(path, ctrl) -> list[Step]:
 
 def bench(controller_name: str = "planar", scenario: str = "nominal", controller=None, progress: bool = True,
           reference=None, save_to=None, max_steps: int | None = None, against: str | None = None,
-          primed: bool = False, spun: bool = False, polled: bool = False) -> tuple[dict, dict]:
+          diagnostics=()) -> tuple[dict, dict]:
     """Record once (or load `reference`), replay in both regimes; the figures as a flat dict
     (see module docstring) and the per-solve times per regime. against="acados": the same
     OCP built with acados (tools/acados_bench.py) replayed interleaved, with the ratios.
-    primed / spun / polled: the diagnostic regimes of the same names (DIAGNOSTICS), ours alone."""
+    `diagnostics`: names of DIAGNOSTICS regimes to run as well, ours alone."""
     if reference is not None:
         from ecu.controller import Controller
         ctrl = controller or Controller.load(controller_name, build_if_missing=True, progress=progress)
@@ -228,10 +229,9 @@ def bench(controller_name: str = "planar", scenario: str = "nominal", controller
             out[f"{regime}_preempted_solves"] = int(r["preempted"].sum())
             if rival is not None:
                 series[f"acados {regime}"] = rival.take(out, regime)
-        for regime, how in DIAGNOSTICS.items():
-            if not {"primed": primed, "spun": spun, "polled": polled}[regime]:
-                continue
-            with _polled_cpu() if regime == "polled" else contextlib.nullcontext():
+        for regime in (d for d in DIAGNOSTICS if d in diagnostics):
+            how, around = DIAGNOSTICS[regime]
+            with around():
                 r = replay(ctrl, steps, REGIMES["cold"], progress=progress, **how)
             series[regime] = r["times_ms"]
             summarise(out, f"{regime}_", r["times_ms"])
@@ -293,8 +293,8 @@ def main(args) -> int:
     from tools.acados_bench import RivalError
     try:
         r, series = bench(args.controller, args.scenario, reference=args.reference, save_to=args.save,
-                          against=getattr(args, "against", None), primed=getattr(args, "primed", False),
-                          spun=getattr(args, "spun", False), polled=getattr(args, "polled", False))
+                          against=getattr(args, "against", None),
+                          diagnostics=[d for d in DIAGNOSTICS if getattr(args, d, False)])
     except (ScenarioError, ValueError, OSError) as exc:
         print(f"hil solver-bench: {exc}", file=sys.stderr)
         return 2

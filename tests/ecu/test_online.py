@@ -43,7 +43,7 @@ def test_generated_online_function_equals_the_numpy_one(controllers, name, case)
     p_c = ctrl._c.p.copy()
     np.testing.assert_allclose(x0_c, x0_np, rtol=1e-12, atol=1e-12)
     ctrl._c.x0[:] = np.nan
-    np.testing.assert_array_equal(ctrl._load_inputs(st, sc, parameters="none"), x0_c)   # online_x0: the same x_0
+    np.testing.assert_array_equal(ctrl._load_inputs(st, sc, ctrl._c.online_x0), x0_c)   # online_x0: the same x_0
     np.testing.assert_array_equal(ctrl._c.p, p_c)                                        # and p left alone
     np.testing.assert_allclose(p_c, p_np, rtol=1e-12, atol=1e-9)
     ctrl.reset()
