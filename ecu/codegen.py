@@ -35,7 +35,7 @@ from ecu.codegen_patch import PATCH_VERSION, apply_all
 _ROOT = Path(__file__).resolve().parent
 # every source file whose content changes the generated C
 SOURCES = [_ROOT / f for f in ("models.py", "ocp.py", "stagewise.py", "layout.py", "calibration.py", "online.py", "dugoff.py",
-                               "codegen_patch.py", "codegen.py")] + [_ROOT.parent / "dbc" / f for f in ("limits.py", "reference.py")]
+                               "codegen_patch.py", "codegen_direct.py", "codegen.py")] + [_ROOT.parent / "dbc" / f for f in ("limits.py", "reference.py")]
 def configs() -> list:
     """The configuration files that shape the solver: the selected calibration (HIL_ECU_CALIBRATION,
     read now) and the tuning."""
@@ -108,11 +108,11 @@ def _say(progress: bool, msg: str):
         print(msg, file=sys.stderr, flush=True)
 
 
-def generate_c(controller: str, out_dir: Path) -> Path:
+def generate_c(controller: str, out_dir: Path, patch=apply_all) -> Path:
     """Generate and patch the C source of `controller` into out_dir; returns the .c path. One
     library, five entry points: prep, qp and cost_gradient (the two phases of an SQP real-time
     iteration, ecu.ocp.rti_functions), online (x_0 and p from a snapshot, ecu.online) and
-    online_x0 (x_0 alone)."""
+    online_x0 (x_0 alone). `patch(src, boxes)`: the edits (tests give others)."""
     import casadi as ca  # build time only
 
     from ecu.ocp import rti_functions
@@ -129,7 +129,7 @@ def generate_c(controller: str, out_dir: Path) -> Path:
     cg.add(casadi_function(controller, calibration.load_vehicle(), vx_weight, fname="online_x0", x0_only=True))
     cg.generate(str(out_dir) + os.sep)
     c_file = out_dir / f"{LIB_NAME}.c"
-    c_file.write_text(apply_all(c_file.read_text(), real_boxes(L.layout(controller))))
+    c_file.write_text(patch(c_file.read_text(), real_boxes(L.layout(controller))))
     return c_file
 
 

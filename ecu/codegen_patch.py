@@ -67,13 +67,16 @@ shipping an unpatched solver (tests/ecu/test_codegen_patch.py checks this).
    exported hil_qp_phase_times() gives the last QP's data conversion in (the gathers, the
    box compaction and HPIPM's set_all packing), the IPM itself and the conversion out, in
    ms (hil solver-bench splits its qp phase with it). Three clock reads, ~0.1 us.
+11. The QP data straight into HPIPM's blocks, in ecu/codegen_direct.py (its docstring): one pass
+   from the inputs into HPIPM's memory, on a map found once by packing tags, checked byte for
+   byte against the conversion above on the second QP. Bit-identical.
 """
 
 from __future__ import annotations
 
 import re
 
-PATCH_VERSION = "hil-7"
+PATCH_VERSION = "hil-8"
 
 _MU0 = re.compile(r"^(?P<ind>[ \t]*)p\.hpipm_options\.mu0 = [^;]*;[ \t]*$", re.M)
 _MODE = re.compile(r"^[ \t]*p\.hpipm_options\.mode = (?P<mode>\d+);[ \t]*$", re.M)
@@ -372,9 +375,15 @@ def patch_qp_clock(src: str) -> str:
     return src[:start] + _CLOCK + body + src[end:]
 
 
-def apply_all(src: str, boxes: tuple | None = None) -> str:
-    """All patches; `boxes` = (idxbx, idxbu) per stage for patch 7 (None: CasADi's all-boxes QP)."""
+def apply_up_to_10(src: str, boxes: tuple | None = None) -> str:
+    """Patches 1-10; `boxes` = (idxbx, idxbu) per stage for patch 7 (None: CasADi's all-boxes QP)."""
     src = patch_hpipm_persistent_memory(patch_hpipm_arg_defaults(src))
     if boxes is not None:
         src = patch_real_boxes(src, *boxes)
     return patch_qp_clock(patch_qp_setup_once(patch_tolerance_override(patch_qp_stats(patch_gathers(src)))))
+
+
+def apply_all(src: str, boxes: tuple | None = None) -> str:
+    """All patches (1-10 here, 11 in ecu/codegen_direct.py, which imports this module)."""
+    from ecu.codegen_direct import patch_direct_fill
+    return patch_direct_fill(apply_up_to_10(src, boxes))

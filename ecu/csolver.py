@@ -128,11 +128,21 @@ class SolverLibrary:
         lib.hil_qp_set_tol.argtypes = [ctypes.c_double, ctypes.c_int]
         lib.hil_qp_phase_times.argtypes = [_DP]
         self.qp_phase_ms = np.zeros(3)        # the last QP: conversion in, IPM, conversion out [ms]
+        lib.hil_qp_set_direct.argtypes = [ctypes.c_int]
 
     def read_qp_phase_times(self) -> np.ndarray:
         """The last QP's own clock (ecu/codegen_patch.py patch 10) into qp_phase_ms."""
         self.lib.hil_qp_phase_times(self.qp_phase_ms.ctypes.data_as(_DP))
         return self.qp_phase_ms
+
+    def direct_fill_state(self) -> int:
+        """The QP data conversion (ecu/codegen_direct.py): 2 the direct fill in use, 0 / 1 not yet
+        mapped / checked (the first two QPs), -1 refused (the original conversion stays)."""
+        return int(self.lib.hil_qp_direct_state())
+
+    def set_direct_fill(self, on: bool) -> None:
+        """Tests and A/B runs: off, the QPs convert their data the original way (bit-identical)."""
+        self.lib.hil_qp_set_direct(int(bool(on)))
 
     def set_qp_tolerance(self, tol: float = 0.0, iter_max: int = 0) -> None:
         """Tests only: HPIPM's four residual tolerances and iteration cap for the following QPs

@@ -240,6 +240,7 @@ def bench(controller_name: str = "planar", scenario: str = "nominal", controller
     finally:
         if rival is not None:
             rival.close()
+    out["qp_direct_fill"] = ctrl._c.direct_fill_state() == 2     # the replays' QP data conversion (ecu/codegen_direct.py)
     return out, series
 
 
@@ -264,7 +265,8 @@ def plot(series: dict, path) -> str:
 def format_table(r: dict) -> str:
     lines = [f"solver-bench {r['controller']} on {r['scenario']}: {r['solves']} recorded solves, "
              f"QP iterations p50 {r['qp_iterations_p50']:g} max {r['qp_iterations_max']}, "
-             f"max |dw - recorded| {r['max_solution_diff']:.2e}",
+             f"max |dw - recorded| {r['max_solution_diff']:.2e}, QP data "
+             + ("filled straight into HPIPM" if r.get("qp_direct_fill") else "by the original conversion"),
              f"{'solver':<8}{'regime':<8}{'phase':<10}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}"]
     for who, prefix in (("project", ""), ("acados", "acados_")):
         if f"{prefix}warm_solve_ms_p50" not in r:

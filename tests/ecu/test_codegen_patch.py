@@ -78,13 +78,15 @@ def test_hpipm_memory_patch_refuses_unknown_shape():
 
 
 def test_qp_data_conversion_is_gathers_in_freshly_generated_c(tmp_path):
-    """Patch 6: no sparse projection is left in casadi_hpipm_solve, each call site is a gather."""
+    """Patch 6: no sparse projection is left in the QP data conversion (since patch 11 its own
+    function, hil_qp_convert), each call site is a gather."""
     pytest.importorskip("casadi")
     src = codegen.generate_c("lin-bicycle", tmp_path).read_text()
-    start = src.index("int casadi_hpipm_solve(struct casadi_hpipm_data* d")
+    start = src.index("static int hil_qp_convert(")
     body = src[start:src.index("\n}\n", start)]
     assert "casadi_project(" not in body and "casadi_hpipm_mproject(" not in body
     assert body.count("if (hil_gather(") >= 10
+    assert "casadi_project(" not in _hpipm_solve_body(src)
     assert "static int hil_gather(int slot" in src
 
 
@@ -187,3 +189,36 @@ def test_qp_clock_patch_refuses_an_unknown_shape():
     from ecu.codegen_patch import _HPIPM_FN, patch_qp_clock
     with pytest.raises(PatchError, match="QP clock"):
         patch_qp_clock(_HPIPM_FN + "    casadi_int k, i, j, n_row, offset;\n  x = 1;\n}\n")
+
+
+def test_direct_fill_in_freshly_generated_c(tmp_path):
+    """Patch 11: casadi_hpipm_solve converts through hil_qp_in (the direct fill once checked), the
+    original conversion is a function of its own, and the map is rebuilt with new HPIPM structures."""
+    pytest.importorskip("casadi")
+    src = codegen.generate_c("planar", tmp_path).read_text()
+    body = _hpipm_solve_body(src)
+    assert "hil_qp_in(d, &qp, qp_mem, qp_size)" in body and "d_ocp_qp_set_all(" not in body
+    assert body.index("if (!hil_hpipm_ready) hil_direct_state = 0;") < body.index("hil_qp_in(")
+    convert = src[src.index("static int hil_qp_convert("):]
+    assert convert.index("d_ocp_qp_set_all(") < convert.index("\n}\n")
+    keep = src[src.index("static int hil_qp_keep("):]
+    keep = keep[:keep.index("\n}\n")]
+    assert "d->I, p->Isp" in keep and "d->u, p->usp" in keep and "d->x, p->xsp" in keep and "set_all" not in keep
+    assert "int hil_qp_direct_state(void)" in src and "void hil_qp_set_direct(int on)" in src
+
+
+def test_direct_fill_patch_refuses_an_unknown_conversion(tmp_path):
+    """A statement it does not know in the conversion, or a gather it has no formula for, stops the build."""
+    pytest.importorskip("casadi")
+    from ecu.codegen_direct import patch_direct_fill
+    from ecu.codegen_patch import apply_up_to_10
+    src = codegen.generate_c("lin-bicycle", tmp_path, patch=apply_up_to_10).read_text()
+    assert "hil_qp_in(" not in src and "hil_qp_in(" in patch_direct_fill(src)
+    extra = src.replace("    d->iter_count = -1;\n", "    d->iter_count = -1;\n    d->lbx[0] *= 2;\n")
+    with pytest.raises(PatchError, match="unknown statements"):
+        patch_direct_fill(extra)
+    other = src.replace("d_qp->lba, p->sp_ba, d->lg,", "d_qp->uba, p->sp_ba, d->lg,")
+    with pytest.raises(PatchError, match="unexpected gather"):
+        patch_direct_fill(other)
+    with pytest.raises(PatchError, match="set_all"):
+        patch_direct_fill(src.replace("d_ocp_qp_set_all(", "d_ocp_qp_set_everything("))

@@ -154,3 +154,32 @@ def test_the_polled_regime_pins_the_bench_next_to_its_poller_and_restores_the_af
         assert len(pollers) == 1 and os.sched_getaffinity(pollers[0]) == {cpu}
         assert os.sched_getscheduler(pollers[0]) == os.SCHED_IDLE
     assert os.sched_getaffinity(0) == before
+
+
+def test_the_direct_fill_is_in_use_and_gives_the_original_conversions_steps_bit_for_bit(recorded):
+    """Patch 11 (ecu/codegen_direct.py): after its check on the second QP the direct fill runs, and
+    the original conversion gives the very same steps (the sequence was recorded with the fill on)."""
+    ctrl, steps = recorded
+    c = ctrl._c
+    assert c.direct_fill_state() == 2
+    c.set_direct_fill(False)
+    try:
+        off = solver_bench.replay(ctrl, steps, 0.0)
+    finally:
+        c.set_direct_fill(True)
+    on = solver_bench.replay(ctrl, steps, 0.0)
+    assert off["max_solution_diff"] == 0.0 and on["max_solution_diff"] == 0.0
+    assert np.median(on["times_ms"]["qp_in"]) > 0
+
+
+@pytest.mark.parametrize("name", ["nl-bicycle", "lin-bicycle"])
+def test_the_bicycles_fill_their_qps_directly_too_with_the_same_steps(controllers, name):
+    ctrl, steps = solver_bench.record(name, "nominal", controller=controllers[name], progress=False)
+    c = ctrl._c
+    assert c.direct_fill_state() == 2
+    c.set_direct_fill(False)
+    try:
+        off = solver_bench.replay(ctrl, steps[:40], 0.0)
+    finally:
+        c.set_direct_fill(True)
+    assert off["max_solution_diff"] == 0.0
