@@ -134,6 +134,20 @@ def generate_c(controller: str, out_dir: Path, patch=apply_all) -> Path:
     return c_file
 
 
+def _generate_in_child(controller: str, out_dir: Path) -> Path:
+    """generate_c in a child process. Generating loads CasADi's HPIPM plugin and with it the wheel's
+    generic libblasfeo.so.0; a solver loaded into that process afterwards binds to it, not to the tuned
+    copy next to it (one soname): IPM p50 1.6 against 0.5 ms back to back here. So the process that
+    builds and then solves (Controller.load with build_if_missing, a campaign worker) stays clean."""
+    code = "import sys; from pathlib import Path; from ecu.codegen import generate_c; generate_c(sys.argv[1], Path(sys.argv[2]))"
+    path = os.pathsep.join(p for p in (str(_ROOT.parent), os.environ.get("PYTHONPATH", "")) if p)
+    r = subprocess.run([sys.executable, "-c", code, controller, str(out_dir)], capture_output=True, text=True,
+                       env=dict(os.environ, PYTHONPATH=path))
+    if r.returncode != 0:
+        raise RuntimeError(f"generating the C of {controller} failed:\n{r.stderr[-4000:]}")
+    return out_dir / f"{LIB_NAME}.c"
+
+
 def real_boxes(lay: L.Layout) -> tuple[list, list]:
     """(idxbx, idxbu): per stage k = 0..N, the states and controls HPIPM boxes (codegen_patch
     patch 7): those with a finite bound in lay.w_bounds(), and all of x_0 (pinned each solve)."""
@@ -187,7 +201,7 @@ def build(controller: str, progress: bool = True, force: bool = False) -> Path:
         try:
             _say(progress, f"[ecu build {controller}] 1/3 generating C with CasADi "
                            f"(N={lay.N}, nx={lay.nx}, nu={lay.nu}) ...")
-            c_file = generate_c(controller, tmp)
+            c_file = _generate_in_child(controller, tmp)
             _say(progress, f"[ecu build {controller}]     {c_file.stat().st_size / 1e6:.1f} MB of C, "
                            f"{time.monotonic() - t0:.1f} s")
             _say(progress, f"[ecu build {controller}] 2/3 compiling with {calibration.load_tuning().build['cc']} "

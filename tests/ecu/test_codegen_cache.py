@@ -12,7 +12,7 @@ def test_key_is_stable_and_per_controller():
 
 def test_key_follows_config_and_sources():
     names = {p.name for p in codegen.SOURCES + codegen.configs()}
-    assert {"models.py", "ocp.py", "codegen_patch.py", "limits.py", "vehicle.toml", "controller.toml"} <= names
+    assert {"models.py", "ocp.py", "codegen_patch.py", "codegen_direct.py", "limits.py", "vehicle.toml", "controller.toml"} <= names
 
 
 def test_cache_dir_env_override(monkeypatch, tmp_path):
@@ -42,3 +42,19 @@ def test_prune_keeps_the_newest_builds_of_that_controller_only(monkeypatch, tmp_
     assert [n for n in left if n.startswith("planar-0")] == [f"planar-{i:016x}" for i in (2, 3, 4)]
     assert sum(n.startswith("nl-bicycle-") for n in left) == 5
     assert "planar-half-written" in left
+
+
+def test_a_build_leaves_casadi_and_its_blasfeo_out_of_the_building_process(tmp_path):
+    """The C is generated in a child process: CasADi's HPIPM plugin, loaded in the builder, would bring
+    the wheel's generic libblasfeo.so.0, and a solver loaded there afterwards would bind to it."""
+    import os
+    import subprocess
+    import sys
+    code = ("import sys; from ecu import codegen; so = codegen.build('lin-bicycle', progress=False); "
+            "maps = open('/proc/self/maps').read(); "
+            "print(so.exists(), 'casadi' in sys.modules, 'libcasadi' in maps, 'libblasfeo' in maps)")
+    env = dict(os.environ, HIL_CACHE_DIR=str(tmp_path), HIL_BLASFEO="wheel")   # no download: the wheel's library
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300,
+                       cwd=Path(__file__).resolve().parents[2])
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.split() == ["True", "False", "False", "False"]
