@@ -35,7 +35,7 @@ from ecu.codegen_patch import PATCH_VERSION, apply_all
 _ROOT = Path(__file__).resolve().parent
 # every source file whose content changes the generated C
 SOURCES = [_ROOT / f for f in ("models.py", "ocp.py", "stagewise.py", "layout.py", "calibration.py", "online.py", "dugoff.py",
-                               "codegen_patch.py", "codegen_direct.py", "codegen.py")] \
+                               "codegen_patch.py", "codegen_direct.py", "codegen_feedback.py", "codegen.py")] \
     + [_ROOT.parent / "dbc" / f for f in ("limits.py", "reference.py")]
 def configs() -> list:
     """The configuration files that shape the solver: the selected calibration (HIL_ECU_CALIBRATION,

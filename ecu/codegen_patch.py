@@ -76,7 +76,7 @@ from __future__ import annotations
 
 import re
 
-PATCH_VERSION = "hil-8"
+PATCH_VERSION = "hil-9"
 
 _MU0 = re.compile(r"^(?P<ind>[ \t]*)p\.hpipm_options\.mu0 = [^;]*;[ \t]*$", re.M)
 _MODE = re.compile(r"^[ \t]*p\.hpipm_options\.mode = (?P<mode>\d+);[ \t]*$", re.M)
@@ -384,6 +384,8 @@ def apply_up_to_10(src: str, boxes: tuple | None = None) -> str:
 
 
 def apply_all(src: str, boxes: tuple | None = None) -> str:
-    """All patches (1-10 here, 11 in ecu/codegen_direct.py, which imports this module)."""
+    """All patches (1-10 here, 11 in ecu/codegen_direct.py) and the feedback call
+    (ecu/codegen_feedback.py); both modules import this one."""
     from ecu.codegen_direct import patch_direct_fill
-    return patch_direct_fill(apply_up_to_10(src, boxes))
+    from ecu.codegen_feedback import add_feedback_call
+    return add_feedback_call(patch_direct_fill(apply_up_to_10(src, boxes)))

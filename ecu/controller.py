@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from dataclasses import dataclass
 from enum import IntEnum
 from pathlib import Path
@@ -82,7 +83,7 @@ class RawSolve(NamedTuple):
     qp_iterations: int        # HPIPM IPM iterations
     sqp_iterations: int
     solve_time_s: float       # preparation + feedback
-    feedback_time_s: float
+    feedback_time_s: float    # the feedback's C calls: x_0 (and p, gradient), its bounds, the QP
 
 # a straight run, no lead, no pre-braking: for warm-up solves and for x_0 alone (it reads no scenario)
 _NEUTRAL_SCENARIO = ScenarioInfo(scenario_id=0, set_id=0, speed_set_mps=20.0, mu_nominal=0.9, wind_speed_mps=0.0,
@@ -99,7 +100,7 @@ class SolveResult:
     qp_iterations: int        # HPIPM IPM iterations, summed over the SQP iterations
     cost: float               # objective at the last linearisation point
     solve_time_s: float       # wall time of the C calls: preparation + feedback
-    feedback_time_s: float    # of which the feedback (the QP after the tick)
+    feedback_time_s: float    # of which the feedback (after the tick: x_0, its bounds, the QP)
     plan_x: np.ndarray        # (N+1, nx) predicted states, ecu.layout order (brake torques in N m)
     plan_u: np.ndarray        # (N, nc) predicted controls (rates; brake rates in N m/s), slacks excluded
     plan_slack: np.ndarray    # (N, n_slack) soft-constraint slacks (fraction of the limit)
@@ -203,13 +204,16 @@ class Controller:
     def _load_inputs(self, state: VehicleState, scenario: ScenarioInfo, online_fn=None) -> np.ndarray:
         """A generated online function writes x_0 (returned) and p from the snapshot: `online_fn`
         c.online (the default: the preparation's p), c.online_tick (the feedback's own p_tick) or
-        c.online_x0 (x_0 alone); non-finite inputs are refused before any C runs."""
+        False (the measurement vector only, for c.run_feedback_x0); non-finite inputs are refused
+        before any C runs."""
         c = self._c
         m = online.measurement(state, scenario, self._issued_tb, out=c.meas)
         if not math.isfinite(m.sum()):          # one test each cycle; the field is named on failure only
             check_finite(state, "state")
             check_finite(scenario, "scenario")
             raise ValueError("non-finite input; refusing to solve")
+        if online_fn is False:
+            return c.x0
         online_fn = online_fn or c.online
         if online_fn():
             raise RuntimeError(f"{online_fn.name}() failed")
@@ -291,19 +295,23 @@ class Controller:
         return self._feedback(state, scenario)
 
     def _feedback(self, state: VehicleState, scenario: ScenarioInfo) -> RawSolve:
-        c, nx = self._c, self.layout.nx
+        c = self._c
         if state is self._grad_inputs[0] and scenario is self._grad_inputs[1]:
-            x0 = self._load_inputs(state, scenario, c.online_x0)   # c.grad already has this p
+            self._load_inputs(state, scenario, online_fn=False)    # c.grad already has this p:
+            rc, qp_status, qp_iter, dt = c.run_feedback_x0()       # x_0 alone, pinned, the QP: one C call
         else:
             # a newer snapshot than the preparation's: its reference in the cost, exactly (the
             # cost is the only place p enters besides the prepared dynamics and constraints)
-            x0 = self._load_inputs(state, scenario, c.online_tick)
+            self._load_inputs(state, scenario, online_fn=False)
+            t0 = time.perf_counter()                              # the C calls, as run_feedback_x0 times them
+            if c.online_tick():
+                raise RuntimeError("online() failed")
             if c.cost_gradient():
                 raise RuntimeError("cost_gradient() failed")
             self._grad_inputs = (state, scenario)
-        np.subtract(x0, c.w0[:nx], out=c.dlbx[:nx])
-        c.dubx[:nx] = c.dlbx[:nx]
-        rc, qp_status, qp_iter, dt = c.run_qp()
+            c.pin_x0()
+            rc, qp_status, qp_iter, _ = c.run_qp()
+            dt = time.perf_counter() - t0
         return RawSolve(rc, qp_status, qp_iter, 1, self._prep_time_s + dt, dt)
 
     def first_command(self, raw: RawSolve):

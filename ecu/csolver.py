@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ecu import layout as L
+from ecu.codegen_feedback import ONLINE_FAILED
 from ecu.online import N_MEAS
 
 _DP = ctypes.POINTER(ctypes.c_double)
@@ -35,6 +36,13 @@ def _nnz(sp) -> int:
     if ncol == 0:
         return 0
     return nrow * ncol if sp[2] == 1 else sp[2 + ncol]
+
+
+class _Call(ctypes.Structure):
+    """struct hil_call of ecu/codegen_feedback.py: a CFunction's buffers, for a call from C."""
+    _fields_ = [("arg", ctypes.c_void_p), ("res", ctypes.c_void_p), ("arg0", ctypes.c_void_p), ("res0", ctypes.c_void_p),
+                ("arg_bytes", ctypes.c_longlong), ("res_bytes", ctypes.c_longlong), ("iw", ctypes.c_void_p),
+                ("w", ctypes.c_void_p), ("mem", ctypes.c_longlong)]
 
 
 class CFunction:
@@ -87,6 +95,12 @@ class CFunction:
             ctypes.memmove(dst, src, size)
         return self._fn(*self._args)
 
+    def call_struct(self) -> _Call:
+        """This function's buffers as C's struct hil_call (the restore of arg and res included)."""
+        (arg, arg0, arg_bytes), (res, res0, res_bytes) = self._restore
+        return _Call(ctypes.addressof(arg), ctypes.addressof(res), ctypes.addressof(arg0), ctypes.addressof(res0),
+                     arg_bytes, res_bytes, self._iw.ctypes.data, self._w.ctypes.data, self._args[4])
+
 
 class SolverLibrary:
     """A loaded solver library with the buffers of one controller's problem.
@@ -129,6 +143,10 @@ class SolverLibrary:
         lib.hil_qp_phase_times.argtypes = [_DP]
         self.qp_phase_ms = np.zeros(3)        # the last QP: conversion in, IPM, conversion out [ms]
         lib.hil_qp_set_direct.argtypes = [ctypes.c_int]
+        self._feedback_calls = (self.online_x0.call_struct(), self.qp.call_struct())
+        lib.hil_feedback_x0.argtypes = [ctypes.c_void_p] * 6 + [ctypes.c_longlong]
+        self._feedback_args = (*(ctypes.addressof(c) for c in self._feedback_calls), self.x0.ctypes.data,
+                               self.w0.ctypes.data, self.dlbx.ctypes.data, self.dubx.ctypes.data, lay.nx)
 
     def read_qp_phase_times(self) -> np.ndarray:
         """The last QP's own clock (ecu/codegen_patch.py patch 10) into qp_phase_ms."""
@@ -170,6 +188,23 @@ class SolverLibrary:
         t0 = time.perf_counter()
         rc = self.prep()
         return rc, time.perf_counter() - t0
+
+    def pin_x0(self) -> None:
+        """The step's first block pinned to the measured x_0: x0 - w0[:nx] as both of its bounds."""
+        nx = self.x0.size
+        np.subtract(self.x0, self.w0[:nx], out=self.dlbx[:nx])
+        self.dubx[:nx] = self.dlbx[:nx]
+
+    def run_feedback_x0(self) -> tuple[int, int, int, float]:
+        """online_x0 on meas, pin_x0 and the QP in one C call (ecu/codegen_feedback.py) -> (qp's
+        return code, HPIPM status, IPM iterations, wall time [s])."""
+        t0 = time.perf_counter()
+        rc = self.lib.hil_feedback_x0(*self._feedback_args)
+        dt = time.perf_counter() - t0
+        if rc == ONLINE_FAILED:
+            raise RuntimeError("online_x0() failed")
+        self.lib.hil_qp_stats(self._stats)
+        return rc, int(self._stats[0]), int(self._stats[1]), dt
 
     def run_qp(self) -> tuple[int, int, int, float]:
         """-> (return code, HPIPM status, IPM iterations, wall time [s])."""

@@ -9,8 +9,9 @@
    caches) and with 35 ms of sleep between solves (as in the ECU, where other processes run in
    between and evict the solver's code and data). Each solve is timed by phase:
      prep      `prep`: linearisation, cost Hessian and gradient, constraint rows (before the tick)
-     feedback  `online_x0` for the tick's x_0 (the preparation's snapshot), the x_0 bounds, and `qp` (after the tick)
-     qp        `qp` alone: the QP function, split by its own clock (ecu/codegen_patch.py patch 10) into
+     feedback  `online_x0` for the tick's x_0 (the preparation's snapshot), the x_0 bounds, and `qp` (after the
+               tick), one C call (ecu/codegen_feedback.py) as in the ECU
+     qp        the QP inside it, by the QP's own clock (ecu/codegen_patch.py patch 10), the sum of
        qp_in     the data conversion into HPIPM (gathers, box compaction, HPIPM's packing)
        ipm       HPIPM's interior-point iterations
        qp_out    the conversion of the solution back
@@ -101,7 +102,7 @@ def involuntary_switches() -> int:
     return resource.getrusage(resource.RUSAGE_THREAD).ru_nivcsw
 
 
-def _solve(c, nx: int, i: int, step: Step) -> tuple[dict, int]:
+def _solve(c, i: int, step: Step) -> tuple[dict, int]:
     """The C calls of recorded step i as the ECU makes them, each timed: (phase times [ms] and
     preempted 0/1, the QP's return code)."""
     perf = time.perf_counter
@@ -113,17 +114,13 @@ def _solve(c, nx: int, i: int, step: Step) -> tuple[dict, int]:
     t0 = perf()
     rc_prep = c.prep()
     t1 = perf()
-    rc_online = c.online_x0()       # the same snapshot as the preparation's: x_0 alone (Controller._feedback)
-    np.subtract(c.x0, c.w0[:nx], out=c.dlbx[:nx])
-    c.dubx[:nx] = c.dlbx[:nx]
+    rc_qp = c.run_feedback_x0()[0]  # the preparation's own snapshot: x_0 alone, pinned, the QP (Controller._feedback)
     t2 = perf()
-    rc_qp = c.qp()
-    t3 = perf()
     preempted = involuntary_switches() != switches
-    if rc_prep or rc_online:
-        raise RuntimeError(f"step {i}: prep rc {rc_prep}, online rc {rc_online}")
+    if rc_prep:
+        raise RuntimeError(f"step {i}: prep rc {rc_prep}")
     qp_in, ipm, qp_out = c.read_qp_phase_times()
-    times = {"prep": (t1 - t0) * 1e3, "qp": (t3 - t2) * 1e3, "feedback": (t3 - t1) * 1e3, "solve": (t3 - t0) * 1e3,
+    times = {"prep": (t1 - t0) * 1e3, "qp": qp_in + ipm + qp_out, "feedback": (t2 - t1) * 1e3, "solve": (t2 - t0) * 1e3,
              "qp_in": qp_in, "ipm": ipm, "qp_out": qp_out, "preempted": preempted}
     return times, rc_qp
 
@@ -132,7 +129,7 @@ def solve_step(ctrl, i: int, step: Step, gap_s: float, primed: bool = False, spi
     """One recorded step again: (phase times [ms] and preempted 0/1, QP iterations, max |dw - recorded|).
     `primed`: the same calls once before, their result unused; `spin`: the gap spent spinning, not
     sleeping (module docstring, 3 and 4)."""
-    c, nx = ctrl._c, ctrl.layout.nx
+    c = ctrl._c
     if gap_s > 0 and spin:
         end = time.perf_counter() + gap_s
         while time.perf_counter() < end:
@@ -140,8 +137,8 @@ def solve_step(ctrl, i: int, step: Step, gap_s: float, primed: bool = False, spi
     elif gap_s > 0:
         time.sleep(gap_s)
     if primed:
-        _solve(c, nx, i, step)
-    times, rc_qp = _solve(c, nx, i, step)
+        _solve(c, i, step)
+    times, rc_qp = _solve(c, i, step)
     c.lib.hil_qp_stats(c._stats)
     diff = float(np.max(np.abs(c.dw - step.dw))) if rc_qp == 0 else float("inf")
     return times, int(c._stats[1]), diff

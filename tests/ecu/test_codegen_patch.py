@@ -222,3 +222,32 @@ def test_direct_fill_patch_refuses_an_unknown_conversion(tmp_path):
         patch_direct_fill(other)
     with pytest.raises(PatchError, match="set_all"):
         patch_direct_fill(src.replace("d_ocp_qp_set_all(", "d_ocp_qp_set_everything("))
+
+
+def test_the_feedback_in_one_c_call_gives_the_step_of_its_three_parts(controllers):
+    """hil_feedback_x0 (ecu/codegen_feedback.py) = online_x0, the x_0 bounds and qp called one by one,
+    bit for bit, and it writes x_0 and both bounds as they do."""
+    import numpy as np
+    from ecu_cases import scenario, state
+    ctrl = controllers["planar"]
+    c, nx = ctrl._c, ctrl.layout.nx
+    ctrl.reset()
+    ctrl.prepare(state(), scenario())
+    saved = {k: getattr(c, k).copy() for k in ("h", "grad", "a", "lba", "uba", "dlbx", "dubx", "w0")}
+    c.meas[:] = 0.0
+    ctrl._load_inputs(state(vy=0.3), scenario(), online_fn=False)
+    c.x0[:] = np.nan
+    c.dlbx[:nx] = c.dubx[:nx] = np.nan
+    rc, _, iterations, dt = c.run_feedback_x0()
+    assert rc == 0 and iterations >= 1 and dt > 0
+    one_call = (c.dw.copy(), c.x0.copy(), c.dlbx.copy(), c.dubx.copy())
+    for k, v in saved.items():
+        if k not in ("dlbx", "dubx"):
+            np.testing.assert_array_equal(getattr(c, k), v)     # the call changed none of the QP's other inputs
+    c.dw[:] = np.nan
+    assert c.online_x0() == 0
+    c.pin_x0()
+    assert c.qp() == 0
+    for a, b in zip(one_call, (c.dw, c.x0, c.dlbx, c.dubx)):
+        np.testing.assert_array_equal(a, b)
+    assert np.all(one_call[2][:nx] == c.x0 - c.w0[:nx]) and np.isfinite(one_call[0]).all()

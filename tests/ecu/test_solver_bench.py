@@ -33,17 +33,17 @@ def test_a_primed_replay_solves_each_step_twice_and_still_gives_the_recorded_ste
     """--primed: an untimed solve of the same step before the timed one; the timed one's result is checked."""
     ctrl, steps = recorded
     calls = {"n": 0}
-    qp = ctrl._c.qp
+    feedback = ctrl._c.run_feedback_x0
 
-    def counting_qp():
+    def counting_feedback():
         calls["n"] += 1
-        return qp()
+        return feedback()
 
-    ctrl._c.qp = counting_qp
+    ctrl._c.run_feedback_x0 = counting_feedback
     try:
         r = solver_bench.replay(ctrl, steps[:10], 0.001, primed=True)
     finally:
-        ctrl._c.qp = qp
+        del ctrl._c.run_feedback_x0
     assert calls["n"] == 20 and r["max_solution_diff"] < 1e-9
 
 
