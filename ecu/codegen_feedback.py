@@ -1,5 +1,6 @@
 """The feedback on the preparation's own snapshot as one exported C call (ecu/csolver.py
-SolverLibrary.run_feedback_x0): `online_x0`, the x_0 bounds of the step and `qp`.
+SolverLibrary.run_feedback_x0): `online_x0`, the x_0 bounds of the step and `qp`; and the
+preparation as one (SolverLibrary.run_prep: `prep` with its arg and res arrays restored in C).
 
 From Python the same work is three foreign calls and two numpy operations (CFunction.__call__
 restores each function's arg and res arrays first). 35 ms after the last solve that glue is cold
@@ -23,6 +24,9 @@ struct hil_call {{          /* a generated function bound to its buffers (ecu/cs
 #define HIL_CALL(fn, c) (memcpy((c)->arg, (c)->arg0, (size_t) (c)->arg_bytes), \\
   memcpy((c)->res, (c)->res0, (size_t) (c)->res_bytes), \\
   fn((const casadi_real**) (c)->arg, (casadi_real**) (c)->res, (c)->iw, (c)->w, (int) (c)->mem))
+CASADI_SYMBOL_EXPORT int hil_prep(const struct hil_call* prep_call) {{   /* the preparation, restore included */
+  return HIL_CALL(prep, prep_call);
+}}
 CASADI_SYMBOL_EXPORT int hil_feedback_x0(const struct hil_call* x0_call, const struct hil_call* qp_call,
                                          const casadi_real* x0, const casadi_real* w0,
                                          casadi_real* dlbx, casadi_real* dubx, long long nx) {{
@@ -35,8 +39,8 @@ CASADI_SYMBOL_EXPORT int hil_feedback_x0(const struct hil_call* x0_call, const s
 
 
 def add_feedback_call(src: str) -> str:
-    """The generated C with hil_feedback_x0 at its end (after online_x0 and qp)."""
-    for fn in ("online_x0", "qp"):
+    """The generated C with hil_prep and hil_feedback_x0 at its end (after prep, online_x0 and qp)."""
+    for fn in ("prep", "online_x0", "qp"):
         if f"CASADI_SYMBOL_EXPORT int {fn}(const casadi_real** arg, casadi_real** res" not in src:
             raise PatchError(f"feedback call: the generated function {fn} is missing")
     return src + FEEDBACK_C

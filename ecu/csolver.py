@@ -143,6 +143,9 @@ class SolverLibrary:
         lib.hil_qp_phase_times.argtypes = [_DP]
         self.qp_phase_ms = np.zeros(3)        # the last QP: conversion in, IPM, conversion out [ms]
         lib.hil_qp_set_direct.argtypes = [ctypes.c_int]
+        self._prep_call = self.prep.call_struct()
+        lib.hil_prep.argtypes = [ctypes.c_void_p]
+        self._prep_arg = ctypes.addressof(self._prep_call)
         self._feedback_calls = (self.online_x0.call_struct(), self.qp.call_struct())
         lib.hil_feedback_x0.argtypes = [ctypes.c_void_p] * 6 + [ctypes.c_longlong]
         self._feedback_args = (*(ctypes.addressof(c) for c in self._feedback_calls), self.x0.ctypes.data,
@@ -184,9 +187,9 @@ class SolverLibrary:
             os.unlink(f.name)   # the mapping stays valid after unlinking
 
     def run_prep(self) -> tuple[int, float]:
-        """-> (return code, wall time [s])."""
+        """prep in one C call (ecu/codegen_feedback.py) -> (return code, wall time [s])."""
         t0 = time.perf_counter()
-        rc = self.prep()
+        rc = self.lib.hil_prep(self._prep_arg)
         return rc, time.perf_counter() - t0
 
     def pin_x0(self) -> None:

@@ -105,22 +105,20 @@ def involuntary_switches() -> int:
 def _solve(c, i: int, step: Step) -> tuple[dict, int]:
     """The C calls of recorded step i as the ECU makes them, each timed: (phase times [ms] and
     preempted 0/1, the QP's return code)."""
-    perf = time.perf_counter
     c.meas[:] = step.meas
     if c.online():                  # the preparation's x_0 and p from the snapshot (not timed:
         raise RuntimeError(f"step {i}: online() failed")   # the ECU does it before the prep)
     c.w0[:] = step.w0
     switches = involuntary_switches()
-    t0 = perf()
-    rc_prep = c.prep()
-    t1 = perf()
-    rc_qp = c.run_feedback_x0()[0]  # the preparation's own snapshot: x_0 alone, pinned, the QP (Controller._feedback)
-    t2 = perf()
+    rc_prep, prep_s = c.run_prep()
+    # the preparation's own snapshot: x_0 alone, pinned, the QP (Controller._feedback)
+    rc_qp, _, _, feedback_s = c.run_feedback_x0()
     preempted = involuntary_switches() != switches
     if rc_prep:
         raise RuntimeError(f"step {i}: prep rc {rc_prep}")
     qp_in, ipm, qp_out = c.read_qp_phase_times()
-    times = {"prep": (t1 - t0) * 1e3, "qp": qp_in + ipm + qp_out, "feedback": (t2 - t1) * 1e3, "solve": (t2 - t0) * 1e3,
+    prep_ms, feedback_ms = prep_s * 1e3, feedback_s * 1e3
+    times = {"prep": prep_ms, "qp": qp_in + ipm + qp_out, "feedback": feedback_ms, "solve": prep_ms + feedback_ms,
              "qp_in": qp_in, "ipm": ipm, "qp_out": qp_out, "preempted": preempted}
     return times, rc_qp
 
