@@ -126,6 +126,12 @@ def check_finite(obj, name: str):
                 raise ValueError(f"{name}.{f.name}{idx} is not finite ({e!r}); refusing to solve")
 
 
+def _call(fn) -> None:
+    """A generated C function (ecu.csolver.CFunction); a non-zero return code raises."""
+    if fn():
+        raise RuntimeError(f"{fn.name}() failed")
+
+
 class Controller:
     """One NMPC (planar, nl-bicycle or lin-bicycle) with its warm start and last feasible plan."""
 
@@ -201,23 +207,22 @@ class Controller:
         return online.online_data(self.name, self.vehicle, self._vx_weight,
                                   online.measurement(st, sc, self._issued_tb), xp=np)
 
-    def _load_inputs(self, state: VehicleState, scenario: ScenarioInfo, online_fn=None) -> np.ndarray:
-        """A generated online function writes x_0 (returned) and p from the snapshot: `online_fn`
-        c.online (the default: the preparation's p), c.online_tick (the feedback's own p_tick) or
-        False (the measurement vector only, for c.run_feedback_x0); non-finite inputs are refused
-        before any C runs."""
-        c = self._c
-        m = online.measurement(state, scenario, self._issued_tb, out=c.meas)
+    def _load_measurement(self, state: VehicleState, scenario: ScenarioInfo) -> None:
+        """The snapshot into the measurement vector c.meas; non-finite inputs are refused before
+        any C runs."""
+        m = online.measurement(state, scenario, self._issued_tb, out=self._c.meas)
         if not math.isfinite(m.sum()):          # one test each cycle; the field is named on failure only
             check_finite(state, "state")
             check_finite(scenario, "scenario")
             raise ValueError("non-finite input; refusing to solve")
-        if online_fn is False:
-            return c.x0
-        online_fn = online_fn or c.online
-        if online_fn():
-            raise RuntimeError(f"{online_fn.name}() failed")
-        return c.x0
+
+    def _load_inputs(self, state: VehicleState, scenario: ScenarioInfo, online_fn=None) -> np.ndarray:
+        """A generated online function writes x_0 (returned) and p from the snapshot: `online_fn`
+        c.online (the default: the preparation's p), c.online_tick (the feedback's own p_tick) or
+        c.online_x0 (x_0 alone)."""
+        self._load_measurement(state, scenario)
+        _call(online_fn or self._c.online)
+        return self._c.x0
 
     def _initial_guess(self, x0: np.ndarray) -> np.ndarray:
         """The last solution shifted by one step, x_0 in front; a straight run at x_0 without one."""
@@ -296,18 +301,16 @@ class Controller:
 
     def _feedback(self, state: VehicleState, scenario: ScenarioInfo) -> RawSolve:
         c = self._c
+        self._load_measurement(state, scenario)
         if state is self._grad_inputs[0] and scenario is self._grad_inputs[1]:
-            self._load_inputs(state, scenario, online_fn=False)    # c.grad already has this p:
-            rc, qp_status, qp_iter, dt = c.run_feedback_x0()       # x_0 alone, pinned, the QP: one C call
+            # c.grad already has this p: x_0 alone, pinned, the QP, in one C call
+            rc, qp_status, qp_iter, dt = c.run_feedback_x0()
         else:
             # a newer snapshot than the preparation's: its reference in the cost, exactly (the
             # cost is the only place p enters besides the prepared dynamics and constraints)
-            self._load_inputs(state, scenario, online_fn=False)
             t0 = time.perf_counter()                              # the C calls, as run_feedback_x0 times them
-            if c.online_tick():
-                raise RuntimeError("online() failed")
-            if c.cost_gradient():
-                raise RuntimeError("cost_gradient() failed")
+            _call(c.online_tick)
+            _call(c.cost_gradient)
             self._grad_inputs = (state, scenario)
             c.pin_x0()
             rc, qp_status, qp_iter, _ = c.run_qp()

@@ -102,9 +102,9 @@ def involuntary_switches() -> int:
     return resource.getrusage(resource.RUSAGE_THREAD).ru_nivcsw
 
 
-def _solve(c, i: int, step: Step) -> tuple[dict, int]:
+def _solve(c, i: int, step: Step) -> tuple[dict, int, int]:
     """The C calls of recorded step i as the ECU makes them, each timed: (phase times [ms] and
-    preempted 0/1, the QP's return code)."""
+    preempted 0/1, the QP's return code, its IPM iterations)."""
     c.meas[:] = step.meas
     if c.online():                  # the preparation's x_0 and p from the snapshot (not timed:
         raise RuntimeError(f"step {i}: online() failed")   # the ECU does it before the prep)
@@ -112,7 +112,7 @@ def _solve(c, i: int, step: Step) -> tuple[dict, int]:
     switches = involuntary_switches()
     rc_prep, prep_s = c.run_prep()
     # the preparation's own snapshot: x_0 alone, pinned, the QP (Controller._feedback)
-    rc_qp, _, _, feedback_s = c.run_feedback_x0()
+    rc_qp, _, iterations, feedback_s = c.run_feedback_x0()
     preempted = involuntary_switches() != switches
     if rc_prep:
         raise RuntimeError(f"step {i}: prep rc {rc_prep}")
@@ -120,7 +120,7 @@ def _solve(c, i: int, step: Step) -> tuple[dict, int]:
     prep_ms, feedback_ms = prep_s * 1e3, feedback_s * 1e3
     times = {"prep": prep_ms, "qp": qp_in + ipm + qp_out, "feedback": feedback_ms, "solve": prep_ms + feedback_ms,
              "qp_in": qp_in, "ipm": ipm, "qp_out": qp_out, "preempted": preempted}
-    return times, rc_qp
+    return times, rc_qp, iterations
 
 
 def solve_step(ctrl, i: int, step: Step, gap_s: float, primed: bool = False, spin: bool = False) -> tuple[dict, int, float]:
@@ -136,10 +136,9 @@ def solve_step(ctrl, i: int, step: Step, gap_s: float, primed: bool = False, spi
         time.sleep(gap_s)
     if primed:
         _solve(c, i, step)
-    times, rc_qp = _solve(c, i, step)
-    c.lib.hil_qp_stats(c._stats)
+    times, rc_qp, iterations = _solve(c, i, step)
     diff = float(np.max(np.abs(c.dw - step.dw))) if rc_qp == 0 else float("inf")
-    return times, int(c._stats[1]), diff
+    return times, iterations, diff
 
 
 def replay(ctrl, steps: list[Step], gap_s: float, other=None, progress: bool = False, desc: str = "replay",

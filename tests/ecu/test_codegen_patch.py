@@ -235,7 +235,7 @@ def test_the_feedback_in_one_c_call_gives_the_step_of_its_three_parts(controller
     ctrl.prepare(state(), scenario())
     saved = {k: getattr(c, k).copy() for k in ("h", "grad", "a", "lba", "uba", "dlbx", "dubx", "w0")}
     c.meas[:] = 0.0
-    ctrl._load_inputs(state(vy=0.3), scenario(), online_fn=False)
+    ctrl._load_measurement(state(vy=0.3), scenario())
     c.x0[:] = np.nan
     c.dlbx[:nx] = c.dubx[:nx] = np.nan
     rc, _, iterations, dt = c.run_feedback_x0()
