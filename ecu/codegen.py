@@ -137,7 +137,7 @@ def generate_c(controller: str, out_dir: Path, patch=apply_all) -> Path:
 def _generate_in_child(controller: str, out_dir: Path) -> Path:
     """generate_c in a child process. Generating loads CasADi's HPIPM plugin and with it the wheel's
     generic libblasfeo.so.0; a solver loaded into that process afterwards binds to it, not to the tuned
-    copy next to it (one soname): IPM p50 1.6 against 0.5 ms back to back here. So the process that
+    copy next to it (one soname): IPM p50 1.64 against 0.50 ms back to back here (docs/models.md §5). So the process that
     builds and then solves (Controller.load with build_if_missing, a campaign worker) stays clean."""
     code = "import sys; from pathlib import Path; from ecu.codegen import generate_c; generate_c(sys.argv[1], Path(sys.argv[2]))"
     path = os.pathsep.join(p for p in (str(_ROOT.parent), os.environ.get("PYTHONPATH", "")) if p)

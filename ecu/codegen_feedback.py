@@ -6,7 +6,8 @@ From Python the same work is three foreign calls and two numpy operations (CFunc
 restores each function's arg and res arrays first). 35 ms after the last solve that glue is cold
 too: the feedback took 0.07-0.08 ms more than the QP's own clock measured inside it (hil
 solver-bench, quiet). In C it is the three steps and nothing else. The x_0 bounds are computed as
-numpy did them (x_0 - w0 in double, both sides equal): the same step, bit for bit.
+numpy did them (x_0 - w0 in double, both sides equal): the same step, bit for bit. The QP's
+status and iteration count come back in the same call (no hil_qp_stats call after it).
 """
 
 from __future__ import annotations
@@ -29,11 +30,14 @@ CASADI_SYMBOL_EXPORT int hil_prep(const struct hil_call* prep_call) {{   /* the 
 }}
 CASADI_SYMBOL_EXPORT int hil_feedback_x0(const struct hil_call* x0_call, const struct hil_call* qp_call,
                                          const casadi_real* x0, const casadi_real* w0,
-                                         casadi_real* dlbx, casadi_real* dubx, long long nx) {{
+                                         casadi_real* dlbx, casadi_real* dubx, long long nx, long long* stats) {{
   long long i;
+  int rc;
   if (HIL_CALL(online_x0, x0_call)) return {ONLINE_FAILED};
   for (i = 0; i < nx; ++i) dlbx[i] = dubx[i] = x0[i] - w0[i];
-  return HIL_CALL(qp, qp_call);
+  rc = HIL_CALL(qp, qp_call);
+  stats[0] = hil_qp_status; stats[1] = hil_qp_iter;      /* as hil_qp_stats gives them (patch 2) */
+  return rc;
 }}
 """
 

@@ -147,9 +147,10 @@ class SolverLibrary:
         lib.hil_prep.argtypes = [ctypes.c_void_p]
         self._prep_arg = ctypes.addressof(self._prep_call)
         self._feedback_calls = (self.online_x0.call_struct(), self.qp.call_struct())
-        lib.hil_feedback_x0.argtypes = [ctypes.c_void_p] * 6 + [ctypes.c_longlong]
+        lib.hil_feedback_x0.argtypes = [ctypes.c_void_p] * 6 + [ctypes.c_longlong, ctypes.c_void_p]
         self._feedback_args = (*(ctypes.addressof(c) for c in self._feedback_calls), self.x0.ctypes.data,
-                               self.w0.ctypes.data, self.dlbx.ctypes.data, self.dubx.ctypes.data, lay.nx)
+                               self.w0.ctypes.data, self.dlbx.ctypes.data, self.dubx.ctypes.data, lay.nx,
+                               ctypes.addressof(self._stats))
 
     def read_qp_phase_times(self) -> np.ndarray:
         """The last QP's own clock (ecu/codegen_patch.py patch 10) into qp_phase_ms."""
@@ -206,8 +207,7 @@ class SolverLibrary:
         dt = time.perf_counter() - t0
         if rc == ONLINE_FAILED:
             raise RuntimeError("online_x0() failed")
-        self.lib.hil_qp_stats(self._stats)
-        return rc, int(self._stats[0]), int(self._stats[1]), dt
+        return rc, int(self._stats[0]), int(self._stats[1]), dt      # the call wrote the QP's stats
 
     def run_qp(self) -> tuple[int, int, int, float]:
         """-> (return code, HPIPM status, IPM iterations, wall time [s])."""

@@ -238,8 +238,9 @@ def test_the_feedback_in_one_c_call_gives_the_step_of_its_three_parts(controller
     ctrl._load_measurement(state(vy=0.3), scenario())
     c.x0[:] = np.nan
     c.dlbx[:nx] = c.dubx[:nx] = np.nan
-    rc, _, iterations, dt = c.run_feedback_x0()
-    assert rc == 0 and iterations >= 1 and dt > 0
+    c._stats[0] = c._stats[1] = -1
+    rc, status, iterations, dt = c.run_feedback_x0()
+    assert rc == 0 and status == 0 and iterations >= 1 and dt > 0
     one_call = (c.dw.copy(), c.x0.copy(), c.dlbx.copy(), c.dubx.copy())
     for k, v in saved.items():
         if k not in ("dlbx", "dubx"):
@@ -248,6 +249,9 @@ def test_the_feedback_in_one_c_call_gives_the_step_of_its_three_parts(controller
     assert c.online_x0() == 0
     c.pin_x0()
     assert c.qp() == 0
+    c._stats[0] = c._stats[1] = -1
+    c.lib.hil_qp_stats(c._stats)
+    assert (c._stats[0], c._stats[1]) == (status, iterations)     # the one call's stats are the QP's
     for a, b in zip(one_call, (c.dw, c.x0, c.dlbx, c.dubx)):
         np.testing.assert_array_equal(a, b)
     assert np.all(one_call[2][:nx] == c.x0 - c.w0[:nx]) and np.isfinite(one_call[0]).all()
